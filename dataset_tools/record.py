@@ -55,6 +55,10 @@ class RecordingSettings:
     separation_range: tuple[float, float] = (75.0, 125.0)
     max_initial_rate: float = 1.0
     env_kwargs: dict = field(default_factory=dict)
+    # Coverage episodes (see `coverage_start`): their length, range (m from the chief) and top speed (m/s).
+    coverage_steps: int = 300
+    coverage_range: tuple[float, float] = (1.2, 125.0)
+    max_initial_speed: float = 1.0
 
     def make_env(self):
         import gymnasium as gym
@@ -75,8 +79,36 @@ class EpisodeJob:
     steps: int | None = None
 
 
+def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.ndarray:
+    """A start state spread over everything a learner may visit (coverage, not the paper's
+    task): position in a uniform direction at a distance log-uniform in `coverage_range` from
+    the chief, velocity in a uniform direction with a speed log-uniform in
+    [1 mm/s, max_initial_speed), attitude uniform on SO(3), body rate uniform in
+    [−max_initial_rate, max_initial_rate)³ rad/s. Log-uniform, because the last metres and the
+    slow drifts, where docking needs centimetre precision, would otherwise be a few per cent of
+    the starts."""
+    def direction() -> np.ndarray:
+        u = rng.standard_normal(3)
+        return u / np.linalg.norm(u)
+
+    def log_uniform(lo: float, hi: float) -> float:
+        return float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if hi > lo else lo
+
+    r = log_uniform(*settings.coverage_range) * direction()
+    v = (log_uniform(1e-3, settings.max_initial_speed) if settings.max_initial_speed > 1e-3 else 0.0) * direction()
+    q = rng.standard_normal(4)
+    w = rng.uniform(-settings.max_initial_rate, settings.max_initial_rate, 3)
+    return np.concatenate([r, v, q / np.linalg.norm(q), w])
+
+
 def seed_jobs(seed: int, num_episodes: int) -> list[EpisodeJob]:
     return [EpisodeJob(f"seed-{s:06d}", s) for s in range(seed, seed + num_episodes)]
+
+
+def coverage_jobs(seed: int, num_episodes: int, settings: RecordingSettings) -> list[EpisodeJob]:
+    """Short episodes from `coverage_start` states (drawn from the seed, so resumable)."""
+    return [EpisodeJob(f"coverage-{s:06d}", s, tuple(coverage_start(np.random.default_rng([s, 2]), settings).tolist()),
+                       settings.coverage_steps) for s in range(seed, seed + num_episodes)]
 
 
 def make_expert(name: str, env):
@@ -241,8 +273,9 @@ def load_settings(root: Path) -> RecordingSettings:
 
 # --------------------------------------------------------------------------- orchestration
 def record(repo_id: str, root: Path, num_episodes: int, seed: int, settings: RecordingSettings,
-           workers: int = 1, resume: bool = False) -> int:
-    """Record until the episodes for seeds seed … seed+num_episodes−1 all exist; returns the
+           workers: int = 1, resume: bool = False, coverage_episodes: int = 0) -> int:
+    """Record until the episodes for seeds seed … seed+num_episodes−1 (the paper's starts) and
+    `coverage_episodes` coverage episodes (seeds from `seed` too) all exist; returns the
     dataset's episode count."""
     if root.exists() and not resume:
         raise FileExistsError(f"--root {root} already exists: pass --resume to continue it, or choose another root")
@@ -251,7 +284,12 @@ def record(repo_id: str, root: Path, num_episodes: int, seed: int, settings: Rec
             raise ValueError(f"--resume with different settings: dataset has {load_settings(root)}, asked for {settings}")
     else:
         create_root(root, repo_id, settings)
-    return run_jobs(repo_id, root, seed_jobs(seed, num_episodes), settings, workers)
+    n = run_jobs(repo_id, root, seed_jobs(seed, num_episodes), settings, workers)
+    if coverage_episodes:
+        # Short episodes are grouped: a part then holds about one full episode's frames.
+        n = run_jobs(repo_id, root, coverage_jobs(seed, coverage_episodes, settings), settings, workers,
+                     group=max(1, settings.episode_steps // settings.coverage_steps))
+    return n
 
 
 def run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: RecordingSettings,
@@ -341,14 +379,23 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="Gaussian noise on the EXECUTED action (N/kg, N·m); the clean expert action is recorded")
     p.add_argument("--separation-range", type=float, nargs=2, default=(75.0, 125.0), metavar=("LO", "HI"),
                    help="start separation range (m); e.g. 2 125 covers transients at every range")
-    p.add_argument("--max-initial-rate", type=float, default=1.0, help="ω₀ uniform in [0, this)³ rad/s")
+    p.add_argument("--max-initial-rate", type=float, default=1.0,
+                   help="ω₀ uniform in [0, this)³ rad/s (coverage starts: in [−this, this)³)")
+    p.add_argument("--coverage-episodes", type=int, default=0,
+                   help="also record this many short episodes from states spread over everything a learner "
+                        "visits (log-uniform range and speed, any attitude and rate): coverage for imitation")
+    p.add_argument("--coverage-steps", type=int, default=300, help="length of each coverage episode")
+    p.add_argument("--coverage-range", type=float, nargs=2, default=(1.2, 125.0), metavar=("LO", "HI"),
+                   help="coverage starts: distance from the chief (m), log-uniform")
+    p.add_argument("--max-initial-speed", type=float, default=1.0,
+                   help="coverage starts: speed log-uniform in [1 mm/s, this) m/s")
     p.add_argument("--resume", action="store_true", help="continue an existing root to --num-episodes")
     p.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
     args = p.parse_args(argv)
-    for name in ("num_episodes", "episode_steps", "workers"):
+    for name in ("episode_steps", "workers", "coverage_steps"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("obs_noise_std", "max_initial_rate"):
+    for name in ("obs_noise_std", "max_initial_rate", "max_initial_speed"):
         if not getattr(args, name) >= 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if min(args.action_noise_std) < 0:
@@ -356,6 +403,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     lo, hi = args.separation_range
     if not 0 < lo <= hi:
         p.error(f"--separation-range must satisfy 0 < LO <= HI, got {lo} {hi}")
+    if args.num_episodes < 0 or args.coverage_episodes < 0 or args.num_episodes + args.coverage_episodes < 1:
+        p.error(f"--num-episodes and --coverage-episodes must be >= 0 and not both 0, got {args.num_episodes} "
+                f"and {args.coverage_episodes}")
+    lo, hi = args.coverage_range
+    if not 1.0 < lo <= hi:
+        p.error(f"--coverage-range must satisfy 1 < LO <= HI (outside the chief's 1 m keep-out sphere), got {lo} {hi}")
     if not REPO_ID_PATTERN.match(args.repo_id):
         p.error(f"--repo-id must look like 'namespace/name' (letters, digits, '-', '_', '.'), got {args.repo_id!r}")
     args.root = (args.root or default_root(args.repo_id)).expanduser().resolve()
@@ -370,9 +423,11 @@ def main(argv=None) -> None:
     settings = RecordingSettings(expert=args.expert, episode_steps=args.episode_steps,
                                  obs_noise_std=args.obs_noise_std, action_noise_std=tuple(args.action_noise_std),
                                  separation_range=tuple(args.separation_range),
-                                 max_initial_rate=args.max_initial_rate)
+                                 max_initial_rate=args.max_initial_rate, coverage_steps=args.coverage_steps,
+                                 coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed)
     try:
-        n = record(args.repo_id, args.root, args.num_episodes, args.seed, settings, args.workers, args.resume)
+        n = record(args.repo_id, args.root, args.num_episodes, args.seed, settings, args.workers, args.resume,
+                   args.coverage_episodes)
     except (FileExistsError, ValueError) as e:
         sys.exit(f"ilsrd-record: error: {e}")
     except KeyboardInterrupt:

@@ -113,7 +113,9 @@ def test_killed_recorder_resumes_from_its_parts(tmp_path):
 
 
 @pytest.mark.parametrize("argv, match", [
-    (["--num-episodes", "-1"], "--num-episodes must be >= 1"),
+    (["--num-episodes", "-1"], "--num-episodes and --coverage-episodes must be >= 0"),
+    (["--num-episodes", "0"], "not both 0"),
+    (["--coverage-range", "0.5", "10"], "--coverage-range must satisfy 1 < LO"),
     (["--workers", "0"], "--workers must be >= 1"),
     (["--repo-id", "no slash"], "--repo-id must look like"),
     (["--separation-range", "5", "1"], "--separation-range"),
@@ -145,3 +147,25 @@ def test_grouped_parts_hold_the_same_episodes(tmp_path):
     a, b = frames(load(roots[0])), frames(load(roots[1]))
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert [m["key"] for m in rec.recorded_episodes(roots[1])] == ["seg-0", "seg-1", "seg-2"]
+
+
+def test_coverage_episodes_spread_over_the_state_space_and_are_recorded(tmp_path):
+    settings = rec.RecordingSettings(expert="pd", episode_steps=10, coverage_steps=5, coverage_range=(2.0, 50.0),
+                                     max_initial_speed=0.5, max_initial_rate=0.3)
+    s = np.array([rec.coverage_start(np.random.default_rng(k), settings) for k in range(2000)])
+    dist, speed = np.linalg.norm(s[:, :3], axis=1), np.linalg.norm(s[:, 3:6], axis=1)
+    assert 2.0 <= dist.min() and dist.max() <= 50.0 and 1e-3 <= speed.min() and speed.max() < 0.5
+    # log-uniform: as many starts in 2-10 m as in 10-50 m
+    assert abs(np.mean(dist < 10.0) - 0.5) < 0.05
+    assert np.allclose(np.linalg.norm(s[:, 6:10], axis=1), 1.0) and np.abs(s[:, 10:]).max() <= 0.3
+    assert (s[:, 10:] < 0).any() and (s[:, 10:] > 0).any()  # rates of both signs, unlike the paper's
+    assert np.linalg.norm((s[:, :3] / dist[:, None]).mean(0)) < 0.1  # directions spread over the sphere
+    root = tmp_path / "ds"
+    assert rec.record(REPO, root, num_episodes=1, seed=7, settings=settings, coverage_episodes=3) == 4
+    meta = rec.recorded_episodes(root)
+    assert [m["key"] for m in meta] == ["seed-000007", "coverage-000007", "coverage-000008", "coverage-000009"]
+    assert [m["length"] for m in meta] == [10, 5, 5, 5]
+    assert np.allclose(meta[2]["initial_state"], rec.coverage_start(np.random.default_rng([8, 2]), settings))
+    assert rec.load_settings(root) == settings
+    # resuming to more coverage episodes adds only the new ones
+    assert rec.record(REPO, root, num_episodes=1, seed=7, settings=settings, resume=True, coverage_episodes=4) == 5
