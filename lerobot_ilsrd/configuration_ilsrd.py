@@ -14,6 +14,7 @@ from .envs.dynamics import ACTION_DIM, STATE_DIM
 DECODER_TARGETS = ("anchored", "zero", "learnable")
 PREDICTIONS = ("action", "state")
 ACTION_LOSSES = ("l1", "mse")
+ACTION_TRANSFORMS = ("none", "asinh")
 
 
 def validate_state_action_features(config: PreTrainedConfig, policy: str) -> None:
@@ -32,8 +33,9 @@ def validate_state_action_features(config: PreTrainedConfig, policy: str) -> Non
 @PreTrainedConfig.register_subclass("ilsrd")
 @dataclass
 class ILSRDConfig(PreTrainedConfig):
-    """IL-SRD policy configuration. Defaults are the CPU preset (see `configs/`); the paper's
-    Table 1 is chunk 500, 4 heads, 3 encoder / 4 decoder layers, lr 7e-4, wd 5e-5, batch 256.
+    """IL-SRD policy configuration. Defaults are the CPU preset (see `configs/`) but for κ, which
+    stays the paper's 1/n here; the paper's Table 1 is chunk 500, 4 heads, 3 encoder / 4 decoder
+    layers, dropout 0.2, lr 7e-4, wd 5e-5, batch 256.
 
     Structure:
         chunk_size: n, predicted knots per chunk. chunk_stride: k, environment steps between
@@ -49,12 +51,20 @@ class ILSRDConfig(PreTrainedConfig):
             embedding added to queries and keys in every decoder layer (ACT's convention).
         temporal_aggregation / aggregation_coeff: executed action = Σ w̃_i a_i over all chunks
             predicting this step, w_i = exp(−κ·i), i = 0 the oldest; κ defaults to 1/horizon
-            as the paper's code. aggregation_renormalize: during the first steps, where fewer
+            as the paper's code, which weights the oldest predictions most (a feedback delay of
+            about half the horizon in closed loop); κ < 0 weights the newest most
+            (configs/ilsrd_cpu.json: −0.1, a ~10-step window). aggregation_renormalize: during the first steps, where fewer
             chunks exist, normalise the weights over the chunks present (LeRobot's ensembler)
             instead of over all n (the paper's formula read literally, which shrinks the
             first actions).
     Loss:
-        action_loss ("l1"/"mse") on normalised actions, per-dimension action_loss_weights;
+        action_transform: the space the network predicts actions in. "none": the normalised
+        actions; "asinh": a(u) = s·sinh(u·asinh(limit/s)), u ∈ [−1, 1], with s =
+        action_transform_scale per dimension, so an output error costs the same *relative* error
+        at every magnitude (symlog-like): the ~1e-4 N/kg thrusts that hold the last centimetres
+        are as resolvable as the saturated de-tumble torques, where normalised by the dataset's
+        spread they are ~0.3 % of one standard deviation.
+        action_loss ("l1"/"mse") on the predicted representation, per-dimension action_loss_weights;
         physical_loss_weight: the same loss on de-normalised actions in units of the actuator
         limit; effort_weight β: sample weight 1 + β·mean(|a|/limit) over the expert chunk, so
         rare saturated phases (the initial de-tumble) are not averaged away; for state targets
@@ -100,13 +110,15 @@ class ILSRDConfig(PreTrainedConfig):
     use_vae: bool = True
     latent_dim: int = 32
     n_vae_encoder_layers: int = 3
-    dropout: float = 0.1
+    dropout: float = 0.0
 
     # Loss.
+    action_transform: str = "asinh"
+    action_transform_scale: list[float] = field(default_factory=lambda: [1e-3] * 3 + [5e-2] * 3)  # N/kg, N·m
     action_loss: str = "l1"
     action_loss_weights: list[float] = field(default_factory=lambda: [1.0] * ACTION_DIM)
-    physical_loss_weight: float = 1.0
-    effort_weight: float = 2.0
+    physical_loss_weight: float = 0.0
+    effort_weight: float = 0.0
     aux_state_loss_weight: float = 0.0
     normalized_state_loss_weight: float = 1.0
     state_loss_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0, 1.0])  # λ_r, λ_v, λ_q, λ_ω
@@ -120,7 +132,7 @@ class ILSRDConfig(PreTrainedConfig):
     dt: float = 0.1
 
     # Optimiser preset.
-    optimizer_lr: float = 3e-4
+    optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 5e-5
     optimizer_grad_clip_norm: float = 10.0
 
@@ -129,6 +141,9 @@ class ILSRDConfig(PreTrainedConfig):
         self._check_choice("prediction", PREDICTIONS)
         self._check_choice("decoder_target", DECODER_TARGETS)
         self._check_choice("action_loss", ACTION_LOSSES)
+        self._check_choice("action_transform", ACTION_TRANSFORMS)
+        if len(self.action_transform_scale) != ACTION_DIM or min(self.action_transform_scale) <= 0:
+            raise ValueError(f"action_transform_scale must be {ACTION_DIM} positive numbers, got {self.action_transform_scale}")
         for name in ("chunk_size", "chunk_stride", "dim_model", "n_heads", "n_decoder_layers", "latent_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

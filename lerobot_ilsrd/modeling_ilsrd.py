@@ -164,6 +164,9 @@ class ILSRDPolicy(PreTrainedPolicy):
         if dataset_stats is not None:
             self.set_stats(dataset_stats)
         self.register_buffer("action_limit", torch.tensor(config.action_high, dtype=torch.float32))
+        scale = torch.tensor(config.action_transform_scale, dtype=torch.float32)
+        self.register_buffer("transform_scale", scale, persistent=False)
+        self.register_buffer("transform_gain", torch.asinh(self.action_limit / scale), persistent=False)
         self.register_buffer("inertia", torch.diag(torch.tensor(config.inertia, dtype=torch.float32)))
         self.mean_motion = dyn.mean_motion(config.orbit_radius)
         self.ensembler = ACTTemporalEnsembler(config.kappa, config.horizon) if config.temporal_aggregation else None
@@ -206,6 +209,19 @@ class ILSRDPolicy(PreTrainedPolicy):
     def _norm_action(self, x: Tensor) -> Tensor:
         return (x - self.action_mean) / (self.action_std + 1e-8)
 
+    def _encode_action(self, x: Tensor) -> Tensor:
+        """Normalised actions → the network's action representation (see `action_transform`)."""
+        if self.config.action_transform == "none":
+            return x
+        return torch.asinh(self._unnorm_action(x) / self.transform_scale) / self.transform_gain
+
+    def _decode_action(self, u: Tensor) -> Tensor:
+        """The network's action representation → normalised actions, within the limits."""
+        if self.config.action_transform == "none":
+            return u
+        a = self.transform_scale * torch.sinh(u.clamp(-1.0, 1.0) * self.transform_gain)
+        return self._norm_action(a)
+
     def _rescale(self, x: Tensor, factor: float) -> Tensor:
         """Scale a normalised action (or state) by `factor` in physical units."""
         if self.config.prediction == "state":
@@ -232,7 +248,7 @@ class ILSRDPolicy(PreTrainedPolicy):
         chunk = self.model(state, self._unnorm_state(state))[0]
         if self.config.prediction == "state":
             return densify(chunk, self.config.chunk_stride, start=state)
-        return densify(chunk, self.config.chunk_stride)
+        return densify(self._decode_action(chunk), self.config.chunk_stride)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -266,7 +282,7 @@ class ILSRDPolicy(PreTrainedPolicy):
         if cfg.prediction == "state":
             target, target_pad = future, future_pad
         else:
-            target, target_pad = batch[ACTION], batch["action_is_pad"]
+            target, target_pad = self._encode_action(batch[ACTION]), batch["action_is_pad"]
         pred, aux, (mu, log_var) = self.model(state, self._unnorm_state(state), target, target_pad)
 
         valid = (~target_pad).float()
@@ -274,7 +290,7 @@ class ILSRDPolicy(PreTrainedPolicy):
         if cfg.prediction == "state":
             per_sample = self._state_loss(pred, future, valid, info, "state")
         else:
-            per_sample = self._action_loss(pred, target, valid, info)
+            per_sample = self._action_loss(pred, target, batch[ACTION], valid, info)
             if aux is not None:
                 per_sample = per_sample + cfg.aux_state_loss_weight * self._state_loss(
                     aux, future, (~future_pad).float(), info, "aux_state")
@@ -295,7 +311,8 @@ class ILSRDPolicy(PreTrainedPolicy):
         """Mean over the chunk of per-step errors (B, n), ignoring padded steps → (B,)."""
         return (err * valid).sum(1) / valid.sum(1).clamp_min(1)
 
-    def _action_loss(self, pred: Tensor, target: Tensor, valid: Tensor, info: dict) -> Tensor:
+    def _action_loss(self, pred: Tensor, target: Tensor, action: Tensor, valid: Tensor, info: dict) -> Tensor:
+        """`pred` and `target` in the network's representation, `action` the normalised labels."""
         cfg = self.config
         w = pred.new_tensor(cfg.action_loss_weights)
         elementwise = F.l1_loss if cfg.action_loss == "l1" else F.mse_loss
@@ -304,8 +321,8 @@ class ILSRDPolicy(PreTrainedPolicy):
         loss = norm
         if cfg.physical_loss_weight > 0:
             scale = self.action_limit
-            phys_err = elementwise(self._unnorm_action(pred) / scale, self._unnorm_action(target) / scale,
-                                   reduction="none")
+            phys_err = elementwise(self._unnorm_action(self._decode_action(pred)) / scale,
+                                   self._unnorm_action(action) / scale, reduction="none")
             phys = self._masked_mean((phys_err * w).mean(-1), valid)
             info["physical_loss"] = phys.mean().item()
             loss = loss + cfg.physical_loss_weight * phys

@@ -209,3 +209,31 @@ def test_multiscale_state_features_are_sign_invariant_and_saturate():
     feats = torch.tanh(enc.error(s).tile(4) / enc.scales)
     assert feats.shape == (1, 48) and feats.abs().max() <= 1
     assert feats[0, 0] > 0.15 and feats[0, 36] < 1e-3  # 1 cm at scale 5 cm vs scale 50 m
+
+
+def test_asinh_action_transform_round_trips_and_keeps_small_actions_resolvable():
+    policy = ILSRDPolicy(config(), dataset_stats=STATS)
+    a = torch.tensor([[1e-5, -3e-4, 0.19, 1e-3, -7.9, 0.5]])
+    u = policy._encode_action(policy._norm_action(a))
+    assert u.abs().max() <= 1
+    assert torch.allclose(policy._unnorm_action(policy._decode_action(u)), a, rtol=1e-4, atol=1e-6)
+    # Well above the scale (1e-3 N/kg) an output error costs the same relative error at every magnitude.
+    small, large = (policy._encode_action(policy._norm_action(torch.tensor([[x] * 3 + [1.0] * 3])))
+                    for x in (1e-2, 0.15))
+    for u0 in (small, large):
+        back = policy._unnorm_action(policy._decode_action(u0 + 0.01))[0, 0] / policy._unnorm_action(
+            policy._decode_action(u0))[0, 0]
+        assert math.isclose(back.item(), math.exp(0.01 * policy.transform_gain[0].item()), rel_tol=0.02)
+    # Outputs beyond the representable range decode to the actuator limits.
+    assert torch.allclose(policy._unnorm_action(policy._decode_action(torch.full((1, 6), 3.0))),
+                          torch.tensor([[0.2] * 3 + [8.0] * 3]), rtol=1e-4)
+    plain = ILSRDPolicy(config(action_transform="none"), dataset_stats=STATS)
+    x = torch.randn(4, 6)
+    assert torch.equal(plain._encode_action(x), x) and torch.equal(plain._decode_action(x), x)
+
+
+def test_bad_action_transform_is_named():
+    with pytest.raises(ValueError, match="action_transform"):
+        config(action_transform="log")
+    with pytest.raises(ValueError, match="action_transform_scale"):
+        config(action_transform_scale=[0.0] * 6)
