@@ -20,17 +20,15 @@ from .lerobot_cli import command, offline_env
 
 
 def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int, every: int) -> list[np.ndarray]:
-    """True states every `every` steps along policy rollouts from `seeds` (terminal ones dropped)."""
-    from tqdm import tqdm
-
-    from .envs.rollout import rollout
+    """True states every `every` steps along policy rollouts from `seeds`, all stepped together
+    as lerobot-eval's vector envs (terminal states of crashes and divergences dropped)."""
+    from .envs.rollout import rollout_batch
     from .policy_controller import PolicyController
 
-    controller = PolicyController(checkpoint)
-    env = settings.make_env()
+    envs = [settings.make_env() for _ in seeds]
+    trajs = rollout_batch(envs, PolicyController(checkpoint), [{"seed": s} for s in seeds], max_steps=steps)
     out = []
-    for seed in tqdm(seeds, desc="policy rollouts", unit="ep"):
-        traj = rollout(env, controller, seed=seed, max_steps=steps)
+    for traj in trajs:
         keep = traj.states[::every]
         if traj.status in ("crashed", "diverged"):
             keep = keep[:-1]
@@ -55,12 +53,13 @@ def docking_rate(checkpoint: Path, seeds: list[int], steps: int) -> dict:
             "ttp": float(np.mean([r["ttp"] for r in results])), "trp": float(np.mean([r["trp"] for r in results]))}
 
 
-def fine_tune(checkpoint: Path, repo_id: str, root: Path, out: Path, steps: int, batch_size: int, device: str) -> Path:
+def fine_tune(checkpoint: Path, repo_id: str, root: Path, out: Path, steps: int, batch_size: int, device: str,
+              num_workers: int) -> Path:
     """`lerobot-train --policy.path=checkpoint` on the dataset; returns the new checkpoint."""
     cmd = command("lerobot-train", f"--policy.path={checkpoint}", f"--dataset.repo_id={repo_id}",
                   f"--dataset.root={root}", f"--steps={steps}", f"--batch_size={batch_size}", f"--save_freq={steps}",
                   f"--output_dir={out}", f"--policy.device={device}", "--policy.push_to_hub=false",
-                  "--wandb.enable=false", "--num_workers=0")
+                  "--wandb.enable=false", f"--num_workers={num_workers}")
     subprocess.run(cmd, check=True, env=offline_env())
     return out / "checkpoints" / "last" / "pretrained_model"
 
@@ -85,7 +84,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                          group=max(1, len(jobs) // (2 * args.workers)))
         print(f"round {r}: {len(jobs)} expert segments added, dataset has {n} episodes", flush=True)
         checkpoint = fine_tune(checkpoint, args.repo_id, args.dataset_root, args.output_dir / f"round_{r:02d}",
-                               args.train_steps, args.batch_size, args.device)
+                               args.train_steps, args.batch_size, args.device, args.num_workers)
         entry = {"round": r, "checkpoint": str(checkpoint), "segments": len(jobs)}
         if args.eval_episodes:
             entry.update(docking_rate(checkpoint, eval_seeds, args.eval_steps))
@@ -102,17 +101,18 @@ def main(argv=None) -> None:
     p.add_argument("--policy-path", type=Path, required=True, help="a pretrained_model folder to start from")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/dagger"))
     p.add_argument("--rounds", type=int, default=1)
-    p.add_argument("--rollouts", type=int, default=3, help="policy rollouts per round")
-    p.add_argument("--rollout-steps", type=int, default=1000)
-    p.add_argument("--label-every", type=int, default=25)
+    p.add_argument("--rollouts", type=int, default=20, help="policy rollouts per round (stepped together)")
+    p.add_argument("--rollout-steps", type=int, default=2500)
+    p.add_argument("--label-every", type=int, default=20)
     p.add_argument("--segment-steps", type=int, default=100)
-    p.add_argument("--train-steps", type=int, default=1500)
+    p.add_argument("--train-steps", type=int, default=4000)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--eval-episodes", type=int, default=0, help="held-out episodes scored after each round")
     p.add_argument("--eval-seed", type=int, default=100_000, help="as ilsrd-benchmark's heldout protocol")
     p.add_argument("--eval-steps", type=int, default=2500)
     p.add_argument("--seed", type=int, default=500_000, help="rollout seeds, disjoint from recording seeds")
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--workers", type=int, default=1, help="expert labelling processes")
+    p.add_argument("--num-workers", type=int, default=1, help="lerobot-train data-loading workers")
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
     for name in ("rounds", "rollouts", "rollout_steps", "label_every", "segment_steps", "train_steps",

@@ -1,6 +1,7 @@
 """`make demo`: the main job end to end on CPU, offline, with a small embedded default.
 
-1. record MPC demonstrations with `ilsrd-record` (LeRobotDataset v3, 2 workers);
+1. record MPC demonstrations with `ilsrd-record` (LeRobotDataset v3, 2 workers): episodes from
+   the paper's starts plus short coverage episodes;
 2. train `ilsrd` and `vanilla_bc` with `lerobot-train` side by side (configs/ilsrd_cpu.json,
    vanilla_bc_cpu.json);
 3. evaluate the ilsrd checkpoint with `lerobot-eval --env.type=spacecraft_docking`;
@@ -61,12 +62,15 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--episodes", type=int, default=16, help="MPC demonstrations to record")
+    p.add_argument("--coverage-episodes", type=int, default=100, help="short coverage episodes to record")
     p.add_argument("--expert", choices=("mpc", "pd"), default="mpc")
     p.add_argument("--ilsrd-steps", type=int, default=3000)
     p.add_argument("--bc-steps", type=int, default=3000)
     p.add_argument("--runs", type=int, default=1, help="paper protocol runs per start state (deterministic: 1)")
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args(argv)
+    if args.coverage_episodes < 0:
+        p.error(f"--coverage-episodes must be >= 0, got {args.coverage_episodes}")
     for name in ("episodes", "ilsrd_steps", "bc_steps", "runs", "workers"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -77,9 +81,10 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     dataset = out / "dataset"
     if not (dataset / "meta" / "ilsrd_episodes.jsonl").is_file() or \
-            len((dataset / "meta" / "ilsrd_episodes.jsonl").read_text().splitlines()) < args.episodes:
+            len((dataset / "meta" / "ilsrd_episodes.jsonl").read_text().splitlines()) < \
+            args.episodes + args.coverage_episodes:
         _run(command("ilsrd-record", "--repo-id", REPO_ID, "--root", dataset, "--num-episodes", args.episodes,
-                     "--workers", args.workers, "--expert", args.expert, "--separation-range", "2", "125",
+                     "--coverage-episodes", args.coverage_episodes, "--workers", args.workers, "--expert", args.expert,
                      *(["--resume"] if dataset.exists() else [])), out / "record.log")
     timings["record"] = time.perf_counter() - t0
 
@@ -109,7 +114,7 @@ def main(argv=None) -> None:
 
     body = (bench / "report.md").read_text().replace("](fig_", "](benchmark/fig_")
     header = (f"# lerobot-ilsrd demo\n\n{args.episodes} {args.expert.upper()} demonstrations "
-              f"(separation 2-125 m), ilsrd trained {args.ilsrd_steps} steps and vanilla_bc {args.bc_steps} steps "
+              f"from the paper's starts and {args.coverage_episodes} coverage episodes, ilsrd trained {args.ilsrd_steps} steps and vanilla_bc {args.bc_steps} steps "
               f"with lerobot-train on CPU.\n\n"
               f"lerobot-eval (ilsrd, {overall['n_episodes']} episodes): success {overall['pc_success']:.0f} %, "
               f"mean sum of rewards {overall['avg_sum_reward']:.1f}; videos in `lerobot_eval/videos/`.\n\n"
