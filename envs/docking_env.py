@@ -83,7 +83,8 @@ class SpacecraftDockingEnv(gym.Env):
 
     Docked means within 0.05 m, 0.01 m/s, 0.01 rad and 0.01 rad/s of the target
     (r̂ = (0.5, 1.26, 0.5) m, v̂ = 0, q̂ = (1, 0, 0, 0), ω̂ = 0); ``info["is_success"]`` is true
-    while docked. ``info["status"]`` is one of running / docked / crashed / diverged / timeout.
+    while docked and ``info["docked_step"]`` is the first docked step (−1 before). ``info["status"]``
+    is one of running / docked / crashed / diverged / timeout.
     The safe approach speed is ``v_max(d) = safe_speed + safe_speed_slope · n · d`` with
     d = ‖r − r̂‖ (as docking envs in the field, e.g. safe-autonomy-sims); violations are counted.
 
@@ -345,7 +346,8 @@ class SpacecraftDockingEnv(gym.Env):
             "unsafe_speed": self._unsafe,
             "unsafe_speed_steps": self._unsafe_steps,
             "clipped_action_steps": self._clipped_steps,
-            "docked_step": self._docked_step,
+            # An int in every env (−1 until docked): vector envs stack info values per key.
+            "docked_step": -1 if self._docked_step is None else self._docked_step,
         }
 
     # ------------------------------------------------------------------ rendering

@@ -37,6 +37,11 @@ class Trajectory:
     docked_step: int | None
 
 
+def _docked_step(info: dict) -> int | None:
+    """The env's first docked step (its info holds −1 until then)."""
+    return None if info["docked_step"] < 0 else int(info["docked_step"])
+
+
 def rollout(env: gym.Env, controller: Controller, seed: int | None = None, options: dict | None = None,
             max_steps: int | None = None) -> Trajectory:
     """Run `controller` in `env` from `reset(seed, options)` until the episode ends."""
@@ -54,7 +59,7 @@ def rollout(env: gym.Env, controller: Controller, seed: int | None = None, optio
         rewards.append(reward)
         done = terminated or truncated
     return Trajectory(np.asarray(states), np.asarray(observations), np.asarray(actions).reshape(-1, 6),
-                      np.asarray(rewards), info["status"], info["docked_step"])
+                      np.asarray(rewards), info["status"], _docked_step(info))
 
 
 def rollout_batch(envs: list[gym.Env], controller: BatchController, starts: list[dict],
@@ -84,4 +89,4 @@ def rollout_batch(envs: list[gym.Env], controller: BatchController, starts: list
             live[i] = not (terminated or truncated)
         t += 1
     return [Trajectory(np.asarray(s), np.asarray(o), np.asarray(a).reshape(-1, 6), np.asarray(r),
-                       info["status"], info["docked_step"]) for s, o, a, r, info in logs]
+                       info["status"], _docked_step(info)) for s, o, a, r, info in logs]

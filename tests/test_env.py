@@ -215,3 +215,15 @@ def test_lerobot_env_config_builds_and_steps_a_vector_env():
         obs, reward, terminated, truncated, info = vec.step(np.zeros((2, 6), np.float32))
     assert truncated.all() and reward.shape == (2,)
     vec.close()
+
+
+def test_vector_env_steps_when_one_env_docks_and_another_does_not():
+    """Info values keep one type per key (gymnasium stacks them across envs; lerobot-eval died
+    on a None beside an int)."""
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("SpacecraftDocking-v0") for _ in range(2)])
+    envs.reset(seed=[0, 1])
+    envs.envs[0].reset(options={"initial_state": TARGET})
+    for _ in range(2):
+        _, _, _, _, info = envs.step(np.zeros((2, 6)))
+    assert list(info["docked_step"]) == [1, -1] and list(info["is_success"]) == [True, False]
+    envs.close()
