@@ -53,7 +53,8 @@ class ILSRDConfig(PreTrainedConfig):
             predicting this step, w_i = exp(−κ·i), i = 0 the oldest; κ defaults to 1/horizon
             as the paper's code, which weights the oldest predictions most (a feedback delay of
             about half the horizon in closed loop); κ < 0 weights the newest most
-            (configs/ilsrd_cpu.json: −0.1, a ~10-step window). aggregation_renormalize: during the first steps, where fewer
+            (configs/ilsrd_cpu.json: −0.1, a ~10-step window).
+            aggregation_renormalize: during the first steps, where fewer
             chunks exist, normalise the weights over the chunks present (LeRobot's ensembler)
             instead of over all n (the paper's formula read literally, which shrinks the
             first actions).
@@ -61,9 +62,9 @@ class ILSRDConfig(PreTrainedConfig):
         action_transform: the space the network predicts actions in. "none": the normalised
         actions; "asinh": a(u) = s·sinh(u·asinh(limit/s)), u ∈ [−1, 1], with s =
         action_transform_scale per dimension, so an output error costs the same *relative* error
-        at every magnitude (symlog-like): the ~1e-4 N/kg thrusts that hold the last centimetres
-        are as resolvable as the saturated de-tumble torques, where normalised by the dataset's
-        spread they are ~0.3 % of one standard deviation.
+        at every magnitude above s (symlog-like): the ~2e-3 N/kg thrusts that close the last
+        5 cm are as resolvable as the saturated de-tumble torques, where normalised by the
+        dataset's spread (0.03 N/kg) they are a few per cent of one standard deviation.
         action_loss ("l1"/"mse") on the predicted representation, per-dimension action_loss_weights;
         physical_loss_weight: the same loss on de-normalised actions in units of the actuator
         limit; effort_weight β: sample weight 1 + β·mean(|a|/limit) over the expert chunk, so
