@@ -9,28 +9,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from . import checks
 from . import dynamics as dyn
 from .orbits import sample_translation
 
 STATUSES = ("running", "docked", "crashed", "diverged", "timeout")
 TASK_DESCRIPTION = "Dock the deputy spacecraft with the chief's docking port."
-
-
-def _vector(name: str, value, size: int, positive: bool = False) -> np.ndarray:
-    """A float64 vector of `size` from a scalar or a sequence, validated by name."""
-    arr = np.asarray(value, dtype=float).reshape(-1)
-    if arr.size == 1:
-        arr = np.full(size, arr.item())
-    if arr.shape != (size,) or not np.all(np.isfinite(arr)) or (positive and np.any(arr <= 0)):
-        need = "positive " if positive else ""
-        raise ValueError(f"{name} must be a {need}finite scalar or {size} numbers, got {value!r}")
-    return arr
-
-
-def _positive(name: str, value) -> float:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
 
 
 class SpacecraftDockingEnv(gym.Env):
@@ -137,57 +121,56 @@ class SpacecraftDockingEnv(gym.Env):
         thrust_gain: float | list[float] = 1.0,
         render_size: int = 384,
     ):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if render_mode is not None:
+            checks.choice("render_mode", render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
-        if not (isinstance(render_size, int) and render_size >= 64):
-            raise ValueError(f"render_size must be an int >= 64 (pixels), got {render_size!r}")
-        self.render_size = render_size
-        self.dt = _positive("dt", dt)
-        self.max_thrust = _vector("max_thrust", max_thrust, 3, positive=True)
-        self.max_torque = _vector("max_torque", max_torque, 3, positive=True)
-        self.mass = _positive("mass", mass)
-        J = dyn.box_inertia(self.mass, _vector("box_size", box_size, 3, positive=True)) if inertia is None \
-            else np.asarray(inertia, dtype=float)
-        n = dyn.mean_motion(_positive("orbit_radius", orbit_radius))
+        self.render_size = checks.integer("render_size (pixels)", render_size, minimum=64)
+        self.dt = checks.positive("dt", dt)
+        self.max_thrust = checks.numbers("max_thrust", max_thrust, 3, minimum=0, strict=True, broadcast=True)
+        self.max_torque = checks.numbers("max_torque", max_torque, 3, minimum=0, strict=True, broadcast=True)
+        self.mass = checks.positive("mass", mass)
+        J = dyn.box_inertia(self.mass, checks.numbers("box_size", box_size, 3, minimum=0, strict=True)) \
+            if inertia is None else np.asarray(inertia, dtype=float)
+        n = dyn.mean_motion(checks.positive("orbit_radius", orbit_radius))
         self.nominal_params = dyn.PlantParams.create(n, J)
-        inertia_scale = np.sqrt(_vector("inertia_factor", inertia_factor, 3, positive=True))
+        inertia_scale = np.sqrt(checks.numbers("inertia_factor", inertia_factor, 3, minimum=0, strict=True,
+                                               broadcast=True))
         true_J = J * np.outer(inertia_scale, inertia_scale)  # scales principal moments, keeps J SPD
-        gain = _vector("thrust_gain", thrust_gain, 3) / _positive("mass_factor", mass_factor)
+        # A zero or reversed gain is a broken thruster, not a disturbance a controller can be asked to reject.
+        gain = checks.numbers("thrust_gain", thrust_gain, 3, minimum=0, strict=True, broadcast=True) \
+            / checks.positive("mass_factor", mass_factor)
         self.true_params = dyn.PlantParams.create(n, true_J, gain)
         self._plant = dyn.Plant(self.true_params, self.dt)
 
         self.orbit_radius = float(orbit_radius)
-        self.inclination = math.radians(inclination_deg)
-        lo, hi = (float(x) for x in separation_range)
-        if not 0 < lo <= hi:
-            raise ValueError(f"separation_range must satisfy 0 < low <= high, got {separation_range!r}")
-        self.separation_range = (lo, hi)
-        self.max_initial_rate = float(max_initial_rate)
-        if not self.max_initial_rate >= 0:
-            raise ValueError(f"max_initial_rate must be >= 0, got {max_initial_rate!r}")
-        self.target_position = _vector("target_position", target_position, 3)
-        qt = _vector("target_quaternion", target_quaternion, 4)
-        if abs(np.linalg.norm(qt) - 1) > 1e-6:
-            raise ValueError(f"target_quaternion must be a unit quaternion, got {target_quaternion!r}")
+        self.inclination = math.radians(checks.number("inclination_deg", inclination_deg, minimum=-180, maximum=180))
+        self.target_position = checks.numbers("target_position", target_position, 3)
+        qt = checks.unit_quaternion("target_quaternion", target_quaternion)
         self.target_quaternion = qt
-        self.tolerances = tuple(_positive(k, v) for k, v in (
+        self.tolerances = tuple(checks.positive(k, v) for k, v in (
             ("position_tol", position_tol), ("velocity_tol", velocity_tol),
             ("attitude_tol", attitude_tol), ("rate_tol", rate_tol)))
-        self.max_distance = _positive("max_distance", max_distance)
-        self.max_speed = _positive("max_speed", max_speed)
-        self.max_rate = _positive("max_rate", max_rate)
-        self.keep_out_radius = float(keep_out_radius)
-        if not 0 <= self.keep_out_radius < np.linalg.norm(self.target_position):
+        self.max_distance = checks.positive("max_distance", max_distance)
+        self.max_speed = checks.positive("max_speed", max_speed)
+        self.max_rate = checks.positive("max_rate", max_rate)
+        self.keep_out_radius = checks.number("keep_out_radius", keep_out_radius, minimum=0)
+        if not self.keep_out_radius < np.linalg.norm(self.target_position):
             raise ValueError(
                 f"keep_out_radius must be in [0, |target_position|), got {keep_out_radius!r}")
-        self.safe_speed = float(safe_speed)
-        self.safe_speed_slope = float(safe_speed_slope)
-        self.terminate_on_unsafe_speed = bool(terminate_on_unsafe_speed)
-        self.terminate_on_dock = bool(terminate_on_dock)
-        self.obs_noise_std = _vector("obs_noise_std", obs_noise_std, dyn.STATE_DIM)
-        if np.any(self.obs_noise_std < 0):
-            raise ValueError(f"obs_noise_std must be >= 0, got {obs_noise_std!r}")
+        lo, hi = checks.numbers("separation_range", separation_range, 2)
+        if not self.keep_out_radius < lo <= hi < self.max_distance:
+            raise ValueError(f"separation_range must satisfy keep_out_radius ({self.keep_out_radius:g}) < low <= "
+                             f"high < max_distance ({self.max_distance:g}), got {separation_range!r}")
+        self.separation_range = (float(lo), float(hi))
+        self.max_initial_rate = checks.number("max_initial_rate", max_initial_rate, minimum=0)
+        if not self.max_initial_rate * math.sqrt(3) < self.max_rate:
+            raise ValueError(f"max_initial_rate must keep |ω₀| below max_rate ({self.max_rate:g} rad/s), "
+                             f"got {max_initial_rate!r}")
+        self.safe_speed = checks.number("safe_speed", safe_speed, minimum=0)
+        self.safe_speed_slope = checks.number("safe_speed_slope", safe_speed_slope, minimum=0)
+        self.terminate_on_unsafe_speed = checks.boolean("terminate_on_unsafe_speed", terminate_on_unsafe_speed)
+        self.terminate_on_dock = checks.boolean("terminate_on_dock", terminate_on_dock)
+        self.obs_noise_std = checks.numbers("obs_noise_std", obs_noise_std, dyn.STATE_DIM, minimum=0, broadcast=True)
         self._noisy = bool(np.any(self.obs_noise_std > 0))
 
         limits = np.concatenate([self.max_thrust, self.max_torque])

@@ -8,6 +8,8 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from .checks import ConfigFieldError
+
 GYM_ID = "SpacecraftDocking-v0"
 EPISODE_STEPS = 2500
 
@@ -39,6 +41,17 @@ class SpacecraftDockingEnvConfig(EnvConfig):
         }
     )
     features_map: dict[str, str] = field(default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE})
+
+    def __post_init__(self):
+        from .docking_env import SpacecraftDockingEnv
+
+        if not (isinstance(self.episode_length, int) and self.episode_length >= 1):
+            raise ConfigFieldError(f"env.episode_length must be an integer >= 1, got {self.episode_length!r}")
+        kwargs = {k: v for k, v in self.gym_kwargs.items() if k != "max_episode_steps"}
+        try:  # the env's own checks, before lerobot-eval builds its vector envs
+            SpacecraftDockingEnv(**kwargs).close()
+        except (TypeError, ValueError) as e:
+            raise ConfigFieldError(f"env (spacecraft_docking): {e}") from None
 
     @property
     def package_name(self) -> str:

@@ -9,12 +9,15 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from .envs import checks
+from .envs.checks import ConfigFieldError
 from .envs.dynamics import ACTION_DIM, STATE_DIM
 
 DECODER_TARGETS = ("anchored", "zero", "learnable")
 PREDICTIONS = ("action", "state")
 ACTION_LOSSES = ("l1", "mse")
 ACTION_TRANSFORMS = ("none", "asinh")
+MAX_AGGREGATION_EXPONENT = 50.0
 
 
 def validate_state_action_features(config: PreTrainedConfig, policy: str) -> None:
@@ -28,6 +31,26 @@ def validate_state_action_features(config: PreTrainedConfig, policy: str) -> Non
     if action is None or tuple(action.shape) != (ACTION_DIM,):
         raise ValueError(f"{policy} needs output feature '{ACTION}' of shape ({ACTION_DIM},), "
                          f"got output_features={config.output_features}")
+
+
+def require_dataset_stats(dataset_stats: dict | None, policy: str) -> dict:
+    """The training dataset's stats, or a ValueError if they lack the mean/std of
+    `observation.state` or `action` (a dataset without meta/stats.json would train unnormalised)."""
+    missing = [f"{key}.{stat}" for key in (OBS_STATE, ACTION) for stat in ("mean", "std")
+               if stat not in ((dataset_stats or {}).get(key) or {})]
+    if missing:
+        raise ValueError(f"{policy}: the training dataset has no normalisation stats ({', '.join(missing)} missing; "
+                         "is meta/stats.json there?): refusing to train unnormalised. Re-record the dataset or "
+                         "recompute its stats (lerobot.datasets.compute_stats).")
+    return dataset_stats
+
+
+def validate_plant_fields(config: PreTrainedConfig) -> None:
+    """`action_low`/`action_high`: 6 finite numbers each, low < high (thrust N/kg, torque N·m)."""
+    low = checks.numbers("action_low", config.action_low, ACTION_DIM)
+    high = checks.numbers("action_high", config.action_high, ACTION_DIM)
+    if not (low < high).all():
+        raise ValueError(f"action_low must be < action_high, got {config.action_low} and {config.action_high}")
 
 
 @PreTrainedConfig.register_subclass("ilsrd")
@@ -139,37 +162,67 @@ class ILSRDConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        self._check_choice("prediction", PREDICTIONS)
-        self._check_choice("decoder_target", DECODER_TARGETS)
-        self._check_choice("action_loss", ACTION_LOSSES)
-        self._check_choice("action_transform", ACTION_TRANSFORMS)
-        if len(self.action_transform_scale) != ACTION_DIM or min(self.action_transform_scale) <= 0:
-            raise ValueError(f"action_transform_scale must be {ACTION_DIM} positive numbers, got {self.action_transform_scale}")
-        for name in ("chunk_size", "chunk_stride", "dim_model", "n_heads", "n_decoder_layers", "latent_dim"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        try:
+            self._validate()
+        except ValueError as e:
+            raise ConfigFieldError(f"ilsrd config: {e}") from None
+
+    def _validate(self) -> None:
+        """Every field's type and range, named in the error (see `envs.checks`)."""
+        checks.choice("prediction", self.prediction, PREDICTIONS)
+        checks.choice("decoder_target", self.decoder_target, DECODER_TARGETS)
+        checks.choice("action_loss", self.action_loss, ACTION_LOSSES)
+        checks.choice("action_transform", self.action_transform, ACTION_TRANSFORMS)
+        checks.choice("feedforward_activation", self.feedforward_activation, ("relu", "gelu", "glu"))
+        for name in ("chunk_size", "chunk_stride", "dim_model", "n_heads", "dim_feedforward", "n_decoder_layers",
+                     "latent_dim", "n_vae_encoder_layers"):
+            checks.integer(name, getattr(self, name), minimum=1)
+        checks.integer("n_encoder_layers", self.n_encoder_layers, minimum=0)
+        for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "pre_norm", "use_vae"):
+            checks.boolean(name, getattr(self, name))
         if self.dim_model % self.n_heads:
             raise ValueError(f"dim_model ({self.dim_model}) must be divisible by n_heads ({self.n_heads})")
+        if self.n_obs_steps != 1:
+            raise ValueError(f"n_obs_steps must be 1, got {self.n_obs_steps}")
         if self.n_action_steps is None:
             self.n_action_steps = 1 if self.temporal_aggregation else self.horizon
-        if not 1 <= self.n_action_steps <= self.horizon:
+        checks.integer("n_action_steps", self.n_action_steps, minimum=1)
+        if not self.n_action_steps <= self.horizon:
             raise ValueError(f"n_action_steps must be in [1, {self.horizon}] (the chunk's horizon in steps: "
                              f"chunk_size {self.chunk_size}, chunk_stride {self.chunk_stride}), got {self.n_action_steps}")
         if self.temporal_aggregation and self.n_action_steps != 1:
             raise ValueError(f"temporal_aggregation predicts every step: n_action_steps must be 1, got {self.n_action_steps}")
-        if self.n_obs_steps != 1:
-            raise ValueError(f"n_obs_steps must be 1, got {self.n_obs_steps}")
-        for name, size in (("action_loss_weights", ACTION_DIM), ("state_loss_weights", 4),
-                           ("target_position", 3), ("target_quaternion", 4), ("tolerances", 4),
-                           ("action_low", ACTION_DIM), ("action_high", ACTION_DIM), ("inertia", 3)):
-            if len(getattr(self, name)) != size:
-                raise ValueError(f"{name} must have {size} values, got {getattr(self, name)}")
-        if any(lo >= hi for lo, hi in zip(self.action_low, self.action_high)):
-            raise ValueError(f"action_low must be < action_high, got {self.action_low} and {self.action_high}")
-
-    def _check_choice(self, name: str, choices: tuple[str, ...]) -> None:
-        if getattr(self, name) not in choices:
-            raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
+        if self.aggregation_coeff is not None:
+            bound = MAX_AGGREGATION_EXPONENT / max(self.horizon - 1, 1)
+            try:
+                checks.number("aggregation_coeff", self.aggregation_coeff, minimum=-bound, maximum=bound)
+            except ValueError:
+                raise ValueError(
+                    f"aggregation_coeff must be a finite number in [{-bound:.3g}, {bound:.3g}] (|κ|·(horizon−1) <= "
+                    f"{MAX_AGGREGATION_EXPONENT:g} keeps the float32 weights exp(−κ·i) finite over the "
+                    f"{self.horizon}-step horizon), got {self.aggregation_coeff!r}") from None
+        checks.number("dropout", self.dropout, minimum=0.0, maximum=0.99)
+        checks.numbers("feature_scale_factors", self.feature_scale_factors, len(self.feature_scale_factors),
+                       minimum=0, strict=True)
+        if not self.feature_scale_factors:
+            raise ValueError("feature_scale_factors must not be empty")
+        checks.numbers("target_position", self.target_position, 3)
+        checks.unit_quaternion("target_quaternion", self.target_quaternion)
+        checks.numbers("tolerances", self.tolerances, 4, minimum=0, strict=True)
+        checks.numbers("action_transform_scale", self.action_transform_scale, ACTION_DIM, minimum=0, strict=True)
+        weights = checks.numbers("action_loss_weights", self.action_loss_weights, ACTION_DIM, minimum=0)
+        if not weights.any():
+            raise ValueError(f"action_loss_weights must not all be 0, got {self.action_loss_weights}")
+        checks.numbers("state_loss_weights", self.state_loss_weights, 4, minimum=0)
+        for name in ("physical_loss_weight", "effort_weight", "aux_state_loss_weight", "normalized_state_loss_weight",
+                     "kl_weight", "optimizer_weight_decay"):
+            checks.number(name, getattr(self, name), minimum=0)
+        validate_plant_fields(self)
+        checks.positive("orbit_radius", self.orbit_radius)
+        checks.numbers("inertia", self.inertia, 3, minimum=0, strict=True)
+        checks.positive("dt", self.dt)
+        checks.positive("optimizer_lr", self.optimizer_lr)
+        checks.positive("optimizer_grad_clip_norm", self.optimizer_grad_clip_norm)
 
     @property
     def horizon(self) -> int:

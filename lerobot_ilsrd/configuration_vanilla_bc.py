@@ -7,8 +7,9 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 
-from .configuration_ilsrd import ACTION_LOSSES, ILSRDConfig, validate_state_action_features
-from .envs.dynamics import ACTION_DIM
+from .configuration_ilsrd import ACTION_LOSSES, ILSRDConfig, validate_plant_fields, validate_state_action_features
+from .envs import checks
+from .envs.checks import ConfigFieldError
 
 ACTIVATIONS = ("relu", "gelu")
 
@@ -46,19 +47,23 @@ class VanillaBCConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        for name, choices in (("activation", ACTIVATIONS), ("action_loss", ACTION_LOSSES)):
-            if getattr(self, name) not in choices:
-                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
-        if self.n_layers < 2 or self.hidden_dim < 1:
-            raise ValueError(f"n_layers must be >= 2 and hidden_dim >= 1, got {self.n_layers} and {self.hidden_dim}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        try:
+            self._validate()
+        except ValueError as e:
+            raise ConfigFieldError(f"vanilla_bc config: {e}") from None
+
+    def _validate(self) -> None:
+        checks.choice("activation", self.activation, ACTIVATIONS)
+        checks.choice("action_loss", self.action_loss, ACTION_LOSSES)
+        checks.integer("n_layers", self.n_layers, minimum=2)
+        checks.integer("hidden_dim", self.hidden_dim, minimum=1)
+        checks.number("dropout", self.dropout, minimum=0.0, maximum=0.99)
         if self.n_obs_steps != 1:
             raise ValueError(f"n_obs_steps must be 1, got {self.n_obs_steps}")
-        if len(self.action_low) != ACTION_DIM or len(self.action_high) != ACTION_DIM or any(
-                lo >= hi for lo, hi in zip(self.action_low, self.action_high)):
-            raise ValueError(f"action_low/high must be {ACTION_DIM} values with low < high, "
-                             f"got {self.action_low} and {self.action_high}")
+        validate_plant_fields(self)
+        checks.positive("optimizer_lr", self.optimizer_lr)
+        checks.number("optimizer_weight_decay", self.optimizer_weight_decay, minimum=0)
+        checks.positive("optimizer_grad_clip_norm", self.optimizer_grad_clip_norm)
 
     # The same optimiser preset as ilsrd (AdamW from the optimizer_* fields, no scheduler).
     get_optimizer_preset = ILSRDConfig.get_optimizer_preset

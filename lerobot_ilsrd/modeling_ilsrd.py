@@ -23,7 +23,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
-from .configuration_ilsrd import ILSRDConfig
+from .configuration_ilsrd import ILSRDConfig, require_dataset_stats
 from .envs import dynamics as dyn
 
 
@@ -151,7 +151,9 @@ class ILSRDPolicy(PreTrainedPolicy):
     config_class = ILSRDConfig
     name = "ilsrd"
 
-    def __init__(self, config: ILSRDConfig, dataset_stats: dict | None = None, **kwargs):
+    def __init__(self, config: ILSRDConfig, **kwargs):
+        """`dataset_stats`, when passed (lerobot-train passes the training dataset's, None if it has
+        none), must hold the state and action mean/std."""
         super().__init__(config)
         config.validate_features()
         self.config = config
@@ -161,8 +163,8 @@ class ILSRDPolicy(PreTrainedPolicy):
         for prefix, size in (("state", dyn.STATE_DIM), ("action", dyn.ACTION_DIM)):
             self.register_buffer(f"{prefix}_mean", torch.zeros(size))
             self.register_buffer(f"{prefix}_std", torch.ones(size))
-        if dataset_stats is not None:
-            self.set_stats(dataset_stats)
+        if "dataset_stats" in kwargs:
+            self.set_stats(require_dataset_stats(kwargs["dataset_stats"], "ilsrd"))
         self.register_buffer("action_limit", torch.tensor(config.action_high, dtype=torch.float32))
         scale = torch.tensor(config.action_transform_scale, dtype=torch.float32)
         self.register_buffer("transform_scale", scale, persistent=False)
@@ -181,12 +183,14 @@ class ILSRDPolicy(PreTrainedPolicy):
                     buf.copy_(torch.as_tensor(dataset_stats[key][stat], dtype=buf.dtype).reshape(buf.shape))
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, *, dataset_stats: dict | None = None, **kwargs):
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
         """As PreTrainedPolicy's, but stats passed in (fine-tuning on a new dataset, as
         lerobot-train does with --policy.path) replace the saved ones, matching the processors."""
+        has_stats = "dataset_stats" in kwargs
+        dataset_stats = kwargs.pop("dataset_stats", None)
         policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
-        if dataset_stats is not None:
-            policy.set_stats(dataset_stats)
+        if has_stats:
+            policy.set_stats(require_dataset_stats(dataset_stats, "ilsrd"))
         return policy
 
     def get_optim_params(self) -> dict:

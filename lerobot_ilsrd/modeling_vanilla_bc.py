@@ -9,6 +9,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
+from .configuration_ilsrd import require_dataset_stats
 from .configuration_vanilla_bc import VanillaBCConfig
 from .envs.dynamics import ACTION_DIM, STATE_DIM
 
@@ -24,8 +25,12 @@ class VanillaBCPolicy(PreTrainedPolicy):
     name = "vanilla_bc"
 
     def __init__(self, config: VanillaBCConfig, **kwargs):
+        """`dataset_stats`, when passed (lerobot-train passes the training dataset's), must hold the
+        state and action mean/std: the processors normalise with them."""
         super().__init__(config)
         config.validate_features()
+        if "dataset_stats" in kwargs:
+            require_dataset_stats(kwargs["dataset_stats"], "vanilla_bc")
         self.config = config
         activation = {"relu": nn.ReLU, "gelu": nn.GELU}[config.activation]
         dims = [STATE_DIM] + [config.hidden_dim] * (config.n_layers - 1) + [ACTION_DIM]

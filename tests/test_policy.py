@@ -9,6 +9,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 
 import lerobot_ilsrd  # noqa: F401
 from lerobot_ilsrd.configuration_ilsrd import ILSRDConfig
+from lerobot_ilsrd.envs.checks import ConfigFieldError
 from lerobot_ilsrd.modeling_ilsrd import ILSRDPolicy, densify
 from lerobot_ilsrd.processor_ilsrd import make_ilsrd_pre_post_processors
 
@@ -174,7 +175,7 @@ def test_state_servo_inverts_the_nominal_dynamics():
     ({"n_action_steps": 2}, "n_action_steps must be 1"),
 ])
 def test_bad_configs_fail_at_construction(kwargs, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ConfigFieldError, match=match):
         config(**kwargs)
 
 
@@ -233,7 +234,7 @@ def test_asinh_action_transform_round_trips_and_keeps_small_actions_resolvable()
 
 
 def test_bad_action_transform_is_named():
-    with pytest.raises(ValueError, match="action_transform"):
+    with pytest.raises(ConfigFieldError, match="action_transform"):
         config(action_transform="log")
-    with pytest.raises(ValueError, match="action_transform_scale"):
+    with pytest.raises(ConfigFieldError, match="action_transform_scale"):
         config(action_transform_scale=[0.0] * 6)

@@ -11,6 +11,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 
 import lerobot_ilsrd  # noqa: F401
 from lerobot_ilsrd.configuration_vanilla_bc import VanillaBCConfig
+from lerobot_ilsrd.envs.checks import ConfigFieldError
 from lerobot_ilsrd.modeling_vanilla_bc import VanillaBCPolicy
 from lerobot_ilsrd.processor_vanilla_bc import make_vanilla_bc_pre_post_processors
 
@@ -91,7 +92,7 @@ def test_missing_state_feature_fails_at_construction():
     ({"n_layers": 1}, "n_layers"), ({"action_low": [0.0] * 6, "action_high": [0.0] * 6}, "action_low"),
 ])
 def test_bad_configs_fail_at_construction(kwargs, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ConfigFieldError, match=match):
         config(**kwargs)
 
 
