@@ -96,6 +96,10 @@ class MPCConfig:
        {"daqp": {"iter_limit": 500}} for DAQP.
     sqp_iterations: Gauss-Newton SQP iterations per step for the attitude (1 = real-time
        iteration).
+    cold_start_iterations: iterations of the first solve after `reset()` (no plan to warm
+       start from), stopped early once the step is below 1e-4 N·m: one Gauss-Newton step from
+       zero torque is far from the optimum (from a tumbling start it gave [−3.5, 8, −6] N·m
+       against [8, −2.2, −8] converged), and DAgger labels segments that start cold.
     max_speed: per-axis speed cap (m/s) on the planned translation nodes (default 1).
     keep_out_margin: the planned nodes keep ‖r‖ ≥ keep_out_radius + margin (m, default 0.1).
     slack_weight: L1 and quadratic penalty on the keep-out slack (m, m²).
@@ -117,6 +121,7 @@ class MPCConfig:
     att_solver: str = "qrqp"
     att_solver_options: dict = field(default_factory=dict)
     sqp_iterations: int = 1
+    cold_start_iterations: int = 30
     max_speed: float = 1.0
     keep_out_margin: float = 0.1
     slack_weight: float = 1e6
@@ -394,8 +399,10 @@ class _AttitudeSQP:
         r = ca.vertcat(*res)
         self.nU, n_r = 3 * Nc, r.numel()
         self.iterations = int(cfg.sqp_iterations)
-        if self.iterations < 1:
-            raise ValueError(f"sqp_iterations must be >= 1, got {cfg.sqp_iterations!r}")
+        self.cold_iterations = int(cfg.cold_start_iterations)
+        if self.iterations < 1 or self.cold_iterations < 1:
+            raise ValueError(f"sqp_iterations and cold_start_iterations must be >= 1, got "
+                             f"{cfg.sqp_iterations!r} and {cfg.cold_start_iterations!r}")
         # Residuals and their Jacobian (stored transposed: column-major), via zero-copy buffers.
         self.residual = ca.Function("att_residual", [U, x0], [r, ca.densify(ca.jacobian(r, U))])
         self._U, self._x0 = np.zeros(self.nU), np.zeros(7)
@@ -415,11 +422,11 @@ class _AttitudeSQP:
 
     def solve(self, x0: np.ndarray) -> np.ndarray:
         """Torque (3, N·m) for attitude state x0 = (q, ω) (7); raises on failure."""
-        U = self.plan.shifted().ravel() if self.plan.controls is not None else np.zeros(self.nU)
-        U = np.clip(U, self.low, self.high)
+        warm = self.plan.controls is not None
+        U = np.clip(self.plan.shifted().ravel() if warm else np.zeros(self.nU), self.low, self.high)
         self._x0[:] = x0
         qp = self.qp
-        for _ in range(self.iterations):
+        for _ in range(self.iterations if warm else self.cold_iterations):
             self._U[:] = U
             self._eval()
             Jt = self._Jt
@@ -427,7 +434,10 @@ class _AttitudeSQP:
             qp.g[:] = Jt @ self._r
             qp.lbz[:] = self.low - U
             qp.ubz[:] = self.high - U
-            U = np.clip(U + qp.solve(), self.low, self.high)
+            step = qp.solve()
+            U = np.clip(U + step, self.low, self.high)
+            if not warm and np.max(np.abs(step)) < 1e-4:
+                break
         _finite(U, "attitude plan")
         self.plan.controls, self.plan.age = U.reshape(-1, 3), 0.0
         return self.plan.controls[0]

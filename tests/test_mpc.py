@@ -196,3 +196,20 @@ def test_options_are_validated(env):
         MPCExpert.from_env(env, att_horizon=5, att_control_horizon=6)
     with pytest.raises(ValueError, match="keep_out"):
         MPCExpert.from_env(env, keep_out_margin=0.5)  # 1.5 m > |r̂| = 1.445 m
+
+
+def test_first_label_after_reset_is_a_converged_solve(env):
+    """A cold expert (DAgger segments start from `reset()`) iterates its first attitude solve:
+    from a tumbling start its first torque matches a 200-iteration solve, where a single
+    Gauss-Newton step from zero torque is newtons-metres off."""
+    obs, _ = env.reset(seed=4)
+    s = obs["agent_pos"]
+    reference = MPCExpert.from_env(env, cold_start_iterations=200).act(s)[3:]
+    converged = MPCExpert.from_env(env).act(s)[3:]
+    one_step = MPCExpert.from_env(env, cold_start_iterations=1).act(s)[3:]
+    assert np.abs(converged - reference).max() < 0.05
+    assert np.abs(one_step - reference).max() > 1.0
+    warm = MPCExpert.from_env(env, cold_start_iterations=1)
+    for _ in range(60):  # the real-time iteration converges over steps at a fixed state
+        a = warm.act(s)[3:]
+    assert np.abs(a - reference).max() < 0.5
