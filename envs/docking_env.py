@@ -67,7 +67,8 @@ class SpacecraftDockingEnv(gym.Env):
 
     Docked means within 0.05 m, 0.01 m/s, 0.01 rad and 0.01 rad/s of the target
     (r̂ = (0.5, 1.26, 0.5) m, v̂ = 0, q̂ = (1, 0, 0, 0), ω̂ = 0); ``info["is_success"]`` is true
-    while docked and ``info["docked_step"]`` is the first docked step (−1 before). ``info["status"]``
+    while docked (with ``success_at_end``, only on the episode's last step, if docked then: the
+    final-state reading) and ``info["docked_step"]`` is the first docked step (−1 before). ``info["status"]``
     is one of running / docked / crashed / diverged / timeout.
     The safe approach speed is ``v_max(d) = safe_speed + safe_speed_slope · n · d`` with
     d = ‖r − r̂‖ (as docking envs in the field, e.g. safe-autonomy-sims); violations are counted.
@@ -115,6 +116,7 @@ class SpacecraftDockingEnv(gym.Env):
         safe_speed_slope: float = 2.0,
         terminate_on_unsafe_speed: bool = False,
         terminate_on_dock: bool = False,
+        success_at_end: bool = False,
         obs_noise_std: float | list[float] = 0.0,
         mass_factor: float = 1.0,
         inertia_factor: float | list[float] = 1.0,
@@ -170,6 +172,7 @@ class SpacecraftDockingEnv(gym.Env):
         self.safe_speed_slope = checks.number("safe_speed_slope", safe_speed_slope, minimum=0)
         self.terminate_on_unsafe_speed = checks.boolean("terminate_on_unsafe_speed", terminate_on_unsafe_speed)
         self.terminate_on_dock = checks.boolean("terminate_on_dock", terminate_on_dock)
+        self.success_at_end = checks.boolean("success_at_end", success_at_end)
         self.obs_noise_std = checks.numbers("obs_noise_std", obs_noise_std, dyn.STATE_DIM, minimum=0, broadcast=True)
         self._noisy = bool(np.any(self.obs_noise_std > 0))
 
@@ -349,19 +352,28 @@ class SpacecraftDockingEnv(gym.Env):
             self._renderer = None
 
 
-class TimeoutStatus(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Names a truncated, still-running episode ``timeout`` in ``info["status"]``.
-
-    Applied outside gymnasium's ``TimeLimit`` by the registration, since the inner env cannot
-    see the horizon that ``gym.make(max_episode_steps=...)`` sets.
+class EpisodeEndInfo(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """What only the end of an episode can say, applied outside gymnasium's ``TimeLimit`` by the
+    registration (the inner env cannot see the horizon ``gym.make(max_episode_steps=...)`` sets):
+    a truncated, still-running episode gets status ``timeout``; with the env's
+    ``success_at_end``, ``info["is_success"]`` is false on every step but the last, so tools
+    that count success at any step (lerobot-eval) judge the final state.
     """
 
     def __init__(self, env: gym.Env):
         gym.utils.RecordConstructorArgs.__init__(self)
         gym.Wrapper.__init__(self, env)
 
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        if self.env.unwrapped.success_at_end:
+            info["is_success"] = False
+        return obs, info
+
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         if truncated and not terminated and info["status"] == "running":
             info["status"] = "timeout"
+        if self.env.unwrapped.success_at_end and not (terminated or truncated):
+            info["is_success"] = False
         return obs, reward, terminated, truncated, info

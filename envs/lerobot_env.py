@@ -33,6 +33,9 @@ class SpacecraftDockingEnvConfig(EnvConfig):
     mass_factor: float = 1.0
     inertia_factor: float = 1.0
     terminate_on_dock: bool = False
+    # lerobot-eval counts an episode a success if `is_success` was true at any step; true here
+    # makes it the final state's (see the env's `success_at_end`).
+    success_at_end: bool = False
     extra_kwargs: dict = field(default_factory=dict)
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
@@ -71,5 +74,6 @@ class SpacecraftDockingEnvConfig(EnvConfig):
             "mass_factor": self.mass_factor,
             "inertia_factor": self.inertia_factor,
             "terminate_on_dock": self.terminate_on_dock,
+            "success_at_end": self.success_at_end,
             **self.extra_kwargs,
         }

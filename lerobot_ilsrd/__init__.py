@@ -32,7 +32,7 @@ if GYM_ID not in gym.registry:
         entry_point="lerobot_ilsrd.envs.docking_env:SpacecraftDockingEnv",
         max_episode_steps=EPISODE_STEPS,
         additional_wrappers=(
-            WrapperSpec("TimeoutStatus", "lerobot_ilsrd.envs.docking_env:TimeoutStatus", {}),),
+            WrapperSpec("EpisodeEndInfo", "lerobot_ilsrd.envs.docking_env:EpisodeEndInfo", {}),),
     )
 
 __all__ = ["GYM_ID", "ClipActionProcessorStep", "ILSRDConfig", "SpacecraftDockingEnvConfig", "VanillaBCConfig"]

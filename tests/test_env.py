@@ -7,6 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 import lerobot_ilsrd  # noqa: F401  (registers the env)
 from lerobot_ilsrd.envs.docking_env import SpacecraftDockingEnv
+from lerobot_ilsrd.envs.lerobot_env import SpacecraftDockingEnvConfig
 
 TARGET = np.array([0.5, 1.26, 0.5, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0], dtype=float)
 
@@ -227,3 +228,14 @@ def test_vector_env_steps_when_one_env_docks_and_another_does_not():
         _, _, _, _, info = envs.step(np.zeros((2, 6)))
     assert list(info["docked_step"]) == [1, -1] and list(info["is_success"]) == [True, False]
     envs.close()
+
+
+def test_success_at_end_reports_only_the_final_state():
+    """lerobot-eval counts success at any step; with success_at_end only the last step says."""
+    for at_end, expected in ((False, [True] * 5), (True, [False] * 4 + [True])):
+        env = gym.make("SpacecraftDocking-v0", max_episode_steps=5, success_at_end=at_end)
+        _, info = env.reset(options={"initial_state": TARGET})
+        assert info["is_success"] == (not at_end)
+        seen = [env.step(np.zeros(6))[4]["is_success"] for _ in range(5)]
+        assert seen == expected
+    assert SpacecraftDockingEnvConfig(success_at_end=True).gym_kwargs["success_at_end"] is True
