@@ -1,11 +1,14 @@
 """The benchmark's controllers by name: each factory builds a `Controller` for an env.
 
 Adding a controller is one entry in `CONTROLLERS`: a factory `(env, checkpoint) -> Controller`
-(checkpoint is None for model-based controllers) and whether it needs a checkpoint.
+(checkpoint is None for model-based controllers), its label, and the `checkpoint_type` its
+checkpoint must declare (None: it takes none).
 """
 
 from __future__ import annotations
 
+import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -14,8 +17,43 @@ from typing import Callable
 @dataclass(frozen=True)
 class ControllerSpec:
     factory: Callable
-    needs_checkpoint: bool
     label: str
+    checkpoint_type: str | None = None  # as `checkpoint_type(path)` reads it
+
+    @property
+    def needs_checkpoint(self) -> bool:
+        return self.checkpoint_type is not None
+
+
+def checkpoint_type(path: Path) -> str:
+    """What a checkpoint declares itself to be: a LeRobot `pretrained_model` folder's config
+    "type" (e.g. "ilsrd", "vanilla_bc"), "sac" for a stable-baselines3 SAC archive (`.zip`),
+    "d4pg" for `rl.d4pg`'s torch file (`.pt`). Raises ValueError for anything else."""
+    path = Path(path)
+    if path.is_dir():
+        config = path / "config.json"
+        if not config.is_file():
+            raise ValueError(f"{path} is a folder without config.json, not a LeRobot pretrained_model")
+        try:
+            return str(json.loads(config.read_text())["type"])
+        except (json.JSONDecodeError, KeyError, TypeError):
+            raise ValueError(f"{config} has no policy \"type\"") from None
+    if not zipfile.is_zipfile(path):  # SB3 archives and torch files are both zip archives
+        raise ValueError(f"{path} is neither a pretrained_model folder nor a SAC/D4PG checkpoint file")
+    with zipfile.ZipFile(path) as archive:
+        if "_stable_baselines3_version" in archive.namelist():
+            data = json.loads(archive.read("data"))
+            # SAC is the only stable-baselines3 algorithm with an entropy coefficient.
+            return "sac" if "ent_coef" in data else f"stable-baselines3 {data['policy_class'].get('__module__')}"
+    import torch
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for files it cannot read
+        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from None
+    if isinstance(ckpt, dict) and {"config", "meta", "agent"} <= set(ckpt) and "actor" in ckpt["agent"]:
+        return "d4pg"
+    raise ValueError(f"{path} is a torch file but not a D4PG checkpoint (no config/meta/agent.actor)")
 
 
 def _mpc(env, checkpoint):
@@ -55,13 +93,13 @@ def _d4pg(env, checkpoint):
 
 
 CONTROLLERS: dict[str, ControllerSpec] = {
-    "mpc": ControllerSpec(_mpc, False, "MPC"),
-    "pid": ControllerSpec(_pid, False, "PID"),
-    "pd": ControllerSpec(_pd, False, "PD"),
-    "bc": ControllerSpec(_lerobot_policy, True, "Vanilla BC"),
-    "ilsrd": ControllerSpec(_lerobot_policy, True, "IL-SRD"),
-    "sac": ControllerSpec(_sac, True, "SAC"),
-    "d4pg": ControllerSpec(_d4pg, True, "D4PG"),
+    "mpc": ControllerSpec(_mpc, "MPC"),
+    "pid": ControllerSpec(_pid, "PID"),
+    "pd": ControllerSpec(_pd, "PD"),
+    "bc": ControllerSpec(_lerobot_policy, "Vanilla BC", "vanilla_bc"),
+    "ilsrd": ControllerSpec(_lerobot_policy, "IL-SRD", "ilsrd"),
+    "sac": ControllerSpec(_sac, "SAC", "sac"),
+    "d4pg": ControllerSpec(_d4pg, "D4PG", "d4pg"),
 }
 
 

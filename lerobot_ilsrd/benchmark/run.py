@@ -1,112 +1,121 @@
 """`ilsrd-benchmark`: every controller, closed loop through the physics, under the paper's protocols.
 
-Writes into ``--output-dir``: ``episodes.jsonl`` (one line per finished episode: controller,
-protocol, seed, initial state, all metrics), ``trajectories/<protocol>/<controller>/<i>.npz``,
-``results.json`` (all episodes plus per-controller summaries), ``report.md`` (tables in the
-paper's layout) and ``fig_<protocol>.png``. A rerun with the same output dir skips episodes
-already in ``episodes.jsonl``, so an interrupted run resumes.
+Writes into ``--output-dir``: ``episodes.jsonl`` (one line per finished episode: its key,
+controller, protocol, seed, initial state, all metrics), ``trajectories/<protocol>/<controller>/
+s<seed>-<key>.npz``, ``results.json`` (this command's episodes plus per-controller summaries),
+``report.md`` (tables in the paper's layout) and ``fig_<protocol>.png``. An episode's key is the
+digest of everything that determines it (`episode_settings`), so a rerun into the same output
+dir reuses exactly the episodes it would compute again — an interrupted run resumes — and
+computes the rest; the report and results.json hold only the current command's episodes.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
+from ..dataset_tools.provenance import (CorruptFileError, append_jsonl, checkpoint_digest, read_jsonl, settings_digest,
+                                       write_atomic)
 from ..envs import metrics
 from ..envs.rollout import Trajectory, rollout, rollout_batch
 from . import report
-from .controllers import CONTROLLERS, make_controller
-from .protocols import PROTOCOLS, Protocol, make_protocol
+from .controllers import CONTROLLERS, checkpoint_type, make_controller
+from .protocols import PROTOCOLS, Episode, Protocol, make_protocol
+
+EPISODES_FILE = "episodes.jsonl"
 
 
-def episode_key(protocol: str, controller: str, index: int) -> str:
-    return f"{protocol}/{controller}/{index}"
+def episode_settings(protocol: Protocol, episode: Episode, name: str, checkpoint: str | None,
+                     episode_steps: int) -> dict:
+    """Everything that determines an episode's outcome (`checkpoint`: the weights' digest)."""
+    return {"protocol": protocol.name, "env_kwargs": protocol.env_kwargs, "seed": episode.seed,
+            "initial_state": episode.initial_state, "episode_steps": episode_steps, "controller": name,
+            "checkpoint": checkpoint}
 
 
 def load_done(out: Path) -> dict[str, dict]:
-    path = out / "episodes.jsonl"
-    if not path.is_file():
-        return {}
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return {episode_key(r["protocol"], r["controller"], r["index"]): r for r in rows}
+    """The finished episodes in `out` by key (raises `CorruptFileError` for a corrupt line)."""
+    return {r["key"]: r for r in read_jsonl(out / EPISODES_FILE) if "key" in r}  # keyless: older format
 
 
-def save_episode(out: Path, protocol: Protocol, name: str, episode, traj: Trajectory, task) -> dict:
-    path = out / "trajectories" / protocol.name / name / f"{episode.index:03d}.npz"
+def save_episode(out: Path, key: str, settings: dict, traj: Trajectory, task) -> dict:
+    path = out / "trajectories" / settings["protocol"] / settings["controller"] / f"s{settings['seed']}-{key}.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, states=traj.states, observations=traj.observations, actions=traj.actions)
-    row = {"protocol": protocol.name, "controller": name, "index": episode.index, "seed": episode.seed,
-           "initial_state": traj.states[0].tolist(), "status": traj.status,
+    # initial_state: where it started (for the heldout protocol, drawn by the env from the seed)
+    row = {"key": key, **settings, "initial_state": traj.states[0].tolist(), "status": traj.status,
            "trajectory": str(path.relative_to(out)),
            "metrics": metrics.episode_metrics(traj.states, traj.actions, task)}
-    with open(out / "episodes.jsonl", "a") as f:
-        f.write(json.dumps(row) + "\n")
+    append_jsonl(out / EPISODES_FILE, row)
     return row
 
 
 def evaluate(name: str, checkpoint: Path | None, protocol: Protocol, out: Path, episode_steps: int,
-             batch_size: int, done: dict) -> None:
-    """Run the protocol's pending episodes for one controller (batched when it can)."""
+             batch_size: int, done: dict) -> list[dict]:
+    """Run the protocol's episodes for one controller that are not in `done` (batched when it
+    can; `done` is updated); returns all its rows in protocol order, with their `index` in it."""
     from tqdm import tqdm
 
-    todo = [e for e in protocol.episodes if episode_key(protocol.name, name, e.index) not in done]
-    if not todo:
-        return
-    env = protocol.make_env(episode_steps)
-    task = metrics.DockingTask.from_env(env)
-    controller = make_controller(name, env, checkpoint)
-    bar = tqdm(total=len(protocol.episodes), initial=len(protocol.episodes) - len(todo),
-               desc=f"{protocol.name}: {CONTROLLERS[name].label}", unit="ep")
-    if hasattr(controller, "act_batch") and batch_size > 1:
-        for i in range(0, len(todo), batch_size):
-            group = todo[i:i + batch_size]
-            envs = [protocol.make_env(episode_steps) for _ in group]
-            for episode, traj in zip(group, rollout_batch(envs, controller, [e.reset_kwargs() for e in group])):
-                save_episode(out, protocol, name, episode, traj, task)
+    digest = None if checkpoint is None else checkpoint_digest(checkpoint)
+    settings = {e.index: episode_settings(protocol, e, name, digest, episode_steps) for e in protocol.episodes}
+    keys = {i: settings_digest(s) for i, s in settings.items()}
+    todo = [e for e in protocol.episodes if keys[e.index] not in done]
+    if todo:
+        env = protocol.make_env(episode_steps)
+        task = metrics.DockingTask.from_env(env)
+        controller = make_controller(name, env, checkpoint)
+        bar = tqdm(total=len(protocol.episodes), initial=len(protocol.episodes) - len(todo),
+                   desc=f"{protocol.name}: {CONTROLLERS[name].label}", unit="ep")
+        batch = batch_size if hasattr(controller, "act_batch") else 1
+        for i in range(0, len(todo), batch):
+            group = todo[i:i + batch]
+            if batch == 1:
+                trajs = [rollout(env, controller, **group[0].reset_kwargs())]
+            else:
+                envs = [protocol.make_env(episode_steps) for _ in group]
+                trajs = rollout_batch(envs, controller, [e.reset_kwargs() for e in group])
+            for episode, traj in zip(group, trajs):
+                key = keys[episode.index]
+                done[key] = save_episode(out, key, settings[episode.index], traj, task)
                 bar.update()
-    else:
-        for episode in todo:
-            save_episode(out, protocol, name, episode, rollout(env, controller, **episode.reset_kwargs()), task)
-            bar.update()
-    bar.close()
+        bar.close()
+    return [{**done[keys[e.index]], "index": e.index} for e in protocol.episodes]
 
 
-def write_outputs(out: Path, protocols: list[Protocol], names: list[str], args_record: dict) -> str:
-    rows = list(load_done(out).values())
+def write_outputs(out: Path, protocols: list[Protocol], rows: dict[str, dict[str, list[dict]]],
+                  args_record: dict) -> str:
+    """report.md, results.json and the figures from `rows[protocol][controller]` (this command's)."""
     sections = [f"# lerobot-ilsrd benchmark\n\nGenerated {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. "
                 f"Command settings: `{json.dumps(args_record)}`.\n"]
     summaries = {}
     for protocol in protocols:
-        by_label = {}
-        for name in names:
-            eps = [r for r in rows if r["protocol"] == protocol.name and r["controller"] == name]
-            if eps:
-                by_label[CONTROLLERS[name].label] = sorted(eps, key=lambda r: r["index"])
+        by_label = {CONTROLLERS[name].label: eps for name, eps in rows[protocol.name].items()}
         per_label = {label: [r["metrics"] for r in eps] for label, eps in by_label.items()}
         summaries[protocol.name] = {label: metrics.summarize(m) for label, m in per_label.items()}
         sections.append(f"## Protocol `{protocol.name}` ({len(protocol.episodes)} episodes per controller, "
                         f"env kwargs {protocol.env_kwargs or 'nominal'})\n\n{report.table(per_label)}\n")
         first = {label: np.load(out / eps[0]["trajectory"])["states"] for label, eps in by_label.items()}
-        if first:
-            fig = out / f"fig_{protocol.name}.png"
-            env = protocol.make_env(10)
-            target = np.r_[env.unwrapped.target_position, np.zeros(3), env.unwrapped.target_quaternion, np.zeros(3)]
-            report.plot_errors(first, target, env.unwrapped.dt, fig,
-                               f"{protocol.name}: errors from start state 1 (episode {protocol.episodes[0].index})")
-            sections.append(f"![{protocol.name}]({fig.name})\n")
+        fig = out / f"fig_{protocol.name}.png"
+        env = protocol.make_env(10)
+        target = np.r_[env.unwrapped.target_position, np.zeros(3), env.unwrapped.target_quaternion, np.zeros(3)]
+        report.plot_errors(first, target, env.unwrapped.dt, fig,
+                           f"{protocol.name}: errors from start state 1 (episode {protocol.episodes[0].index})")
+        sections.append(f"![{protocol.name}]({fig.name})\n")
     sections.append("## The paper's numbers, for comparison\n\n" + report.paper_table() + "\n\n"
                     "SEC is the stepwise work of the applied wrench (J per step); `SEC inv. dyn.` recovers the "
                     "wrench from the states by central differences, as the paper does for state-predicting "
                     "policies. CS is NA where an episode never settles (see `metrics.convergence_step`).\n")
     text = "\n".join(sections)
-    (out / "report.md").write_text(text)
-    (out / "results.json").write_text(json.dumps({"settings": args_record, "summaries": summaries,
-                                                  "episodes": rows}, indent=1))
+    write_atomic(out / "report.md", text)
+    episodes = [r for by_name in rows.values() for eps in by_name.values() for r in eps]
+    write_atomic(out / "results.json", json.dumps({"settings": args_record, "summaries": summaries,
+                                                   "episodes": episodes}, indent=1))
     return text
 
 
@@ -130,19 +139,28 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     args.controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     args.protocols = [c.strip() for c in args.protocols.split(",") if c.strip()]
-    for c in args.controllers:
-        if c not in CONTROLLERS:
-            p.error(f"--controllers: unknown controller {c!r}; choose from {','.join(CONTROLLERS)}")
-    for c in args.protocols:
-        if c not in PROTOCOLS:
-            p.error(f"--protocols: unknown protocol {c!r}; choose from {','.join(PROTOCOLS)}")
+    for kind, names, known in (("controller", args.controllers, CONTROLLERS),
+                               ("protocol", args.protocols, PROTOCOLS)):
+        if not names:
+            p.error(f"--{kind}s: no {kind} given; choose from {','.join(known)}")
+        for c in names:
+            if c not in known:
+                p.error(f"--{kind}s: unknown {kind} {c!r}; choose from {','.join(known)}")
     checkpoints = {}
     for item in args.checkpoint:
         name, sep, path = item.partition("=")
-        if not sep or name not in CONTROLLERS:
-            p.error(f"--checkpoint must be NAME=PATH with NAME in {','.join(CONTROLLERS)}, got {item!r}")
+        if not sep or name not in CONTROLLERS or not CONTROLLERS[name].needs_checkpoint:
+            learned = [n for n, spec in CONTROLLERS.items() if spec.needs_checkpoint]
+            p.error(f"--checkpoint must be NAME=PATH with NAME in {','.join(learned)}, got {item!r}")
         if not Path(path).exists():
             p.error(f"--checkpoint {name}: {path} does not exist")
+        try:
+            found = checkpoint_type(Path(path))
+        except ValueError as e:
+            p.error(f"--checkpoint {name}: {e}")
+        if found != CONTROLLERS[name].checkpoint_type:
+            p.error(f"--checkpoint {name}={path}: a {found!r} checkpoint, but {name} ({CONTROLLERS[name].label}) "
+                    f"needs type {CONTROLLERS[name].checkpoint_type!r}")
         checkpoints[name] = Path(path)
     for c in args.controllers:
         if CONTROLLERS[c].needs_checkpoint and c not in checkpoints:
@@ -151,11 +169,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in ("initial_states", "runs", "episodes", "episode_steps", "batch_size"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not args.noise_scale >= 0:
-        p.error(f"--noise-scale must be >= 0, got {args.noise_scale}")
+    if args.seed < 0:
+        p.error(f"--seed must be >= 0, got {args.seed}")
+    if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
+        p.error(f"--noise-scale must be finite and >= 0, got {args.noise_scale}")
     for name in ("mass_factor", "inertia_factor"):
-        if not getattr(args, name) > 0:
-            p.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+        if not (math.isfinite(getattr(args, name)) and getattr(args, name) > 0):
+            p.error(f"--{name.replace('_', '-')} must be finite and > 0, got {getattr(args, name)}")
     return args
 
 
@@ -167,16 +187,19 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)  # batch-1 inference gains nothing from threads and suffers from contention
     args = parse_args(argv)
     args.output_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        done = load_done(args.output_dir)
+    except CorruptFileError as e:
+        sys.exit(f"ilsrd-benchmark: error: {e}")
     protocols = [make_protocol(name, initial_states=args.initial_states, runs=args.runs, episodes=args.episodes,
                                seed=args.seed, noise_scale=args.noise_scale, mass_factor=args.mass_factor,
                                inertia_factor=args.inertia_factor) for name in args.protocols]
-    for protocol in protocols:
-        for name in args.controllers:
-            evaluate(name, args.checkpoints.get(name), protocol, args.output_dir, args.episode_steps,
-                     args.batch_size, load_done(args.output_dir))
+    rows = {protocol.name: {name: evaluate(name, args.checkpoints.get(name), protocol, args.output_dir,
+                                           args.episode_steps, args.batch_size, done)
+                            for name in args.controllers} for protocol in protocols}
     record = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "checkpoints"}
-    record["checkpoints"] = {k: str(v) for k, v in args.checkpoints.items()}
-    print(write_outputs(args.output_dir, protocols, args.controllers, record))
+    record["checkpoints"] = {k: {"path": str(v), "digest": checkpoint_digest(v)} for k, v in args.checkpoints.items()}
+    print(write_outputs(args.output_dir, protocols, rows, record))
     print(f"\nwritten: {args.output_dir / 'report.md'}", file=sys.stderr)
 
 
