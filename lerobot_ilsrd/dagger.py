@@ -5,35 +5,64 @@ Each round: roll the current policy out in `SpacecraftDocking-v0`; from every
 append those segments (the expert's own labels) to the dataset with the recorder; fine-tune the
 policy on the grown dataset with `lerobot-train --policy.path=...`; measure the docking rate on
 held-out seeds. The expert is an MPC, so it can be asked anywhere the learner goes.
+
+Resumable round by round: ``<output-dir>/dagger.json`` holds the settings and every finished
+round (its starting and resulting checkpoints' digests, written atomically after each step), so
+a rerun with the same settings skips the rounds already done (``--rounds 2`` after ``--rounds 1``
+runs round 2 only), trains an interrupted round again from scratch, and refuses other settings.
+A segment's key names the policy rolled out, the settings that shape segments, the round, the
+rollout seed and the step, so labelling resumes through the recorder and a new policy adds new
+segments.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from .dataset_tools.provenance import checkpoint_digest, settings_digest, write_atomic
 from .lerobot_cli import command, offline_env
 
+STATE_FILE = "dagger.json"
+FINAL_CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
+# What a rerun must share with the run in --output-dir (not --rounds, nor the process counts).
+RESUME_FLAGS = ("dataset_root", "repo_id", "policy_path", "rollouts", "rollout_steps", "label_every", "segment_steps",
+                "train_steps", "batch_size", "eval_episodes", "eval_seed", "eval_steps", "seed", "device")
 
-def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int, every: int) -> list[np.ndarray]:
-    """True states every `every` steps along policy rollouts from `seeds`, all stepped together
-    as lerobot-eval's vector envs (terminal states of crashes and divergences dropped)."""
+
+def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int,
+                   every: int) -> list[tuple[int, int, np.ndarray]]:
+    """(rollout seed, step, true state) every `every` steps along policy rollouts from `seeds`,
+    all stepped together as lerobot-eval's vector envs (terminal states of crashes and
+    divergences dropped)."""
     from .envs.rollout import rollout_batch
     from .policy_controller import PolicyController
 
     envs = [settings.make_env() for _ in seeds]
     trajs = rollout_batch(envs, PolicyController(checkpoint), [{"seed": s} for s in seeds], max_steps=steps)
     out = []
-    for traj in trajs:
-        keep = traj.states[::every]
-        if traj.status in ("crashed", "diverged"):
-            keep = keep[:-1]
-        out.extend(keep)
+    for seed, traj in zip(seeds, trajs):
+        last = len(traj.states) - 1 if traj.status in ("crashed", "diverged") else None
+        out.extend((seed, t, traj.states[t]) for t in range(0, len(traj.states), every) if t != last)
     return out
+
+
+def segment_jobs(states: list[tuple[int, int, np.ndarray]], round_: int, policy_digest: str, args) -> list:
+    """The expert segments from visited states, keyed by the policy rolled out, the settings that
+    shape the segments, the round, the rollout seed and the step."""
+    from .dataset_tools.record import EpisodeJob
+
+    shape = settings_digest({"rollout_steps": args.rollout_steps, "label_every": args.label_every,
+                             "segment_steps": args.segment_steps})[:6]
+    return [EpisodeJob(f"dagger-r{round_:02d}-p{policy_digest[:8]}-{shape}-s{seed}-t{t:05d}",
+                       seed=int(np.random.SeedSequence([seed, t]).generate_state(1)[0]),
+                       initial_state=tuple(state.tolist()), steps=args.segment_steps) for seed, t, state in states]
 
 
 def docking_rate(checkpoint: Path, seeds: list[int], steps: int) -> dict:
@@ -61,37 +90,103 @@ def fine_tune(checkpoint: Path, repo_id: str, root: Path, out: Path, steps: int,
                   f"--output_dir={out}", f"--policy.device={device}", "--policy.push_to_hub=false",
                   "--wandb.enable=false", f"--num_workers={num_workers}")
     subprocess.run(cmd, check=True, env=offline_env())
-    return out / "checkpoints" / "last" / "pretrained_model"
+    return out / FINAL_CHECKPOINT
 
 
-def run(args: argparse.Namespace) -> list[dict]:
+def complete(checkpoint: Path, digest: str) -> bool:
+    """Whether `checkpoint` is a whole pretrained_model with the recorded digest."""
+    return (checkpoint / "config.json").is_file() and (checkpoint / "model.safetensors").is_file() \
+        and checkpoint_digest(checkpoint) == digest
+
+
+def train_round(r: int, checkpoint: Path, digest: str, settings, args) -> dict:
+    """Label the current policy's visited states (resumable through the recorder's keys) and
+    fine-tune it into ``round_<r>``; returns the round's record (without evaluation)."""
+    from .dataset_tools import record as rec
+
+    seeds = [args.seed + 1000 * r + i for i in range(args.rollouts)]
+    jobs = segment_jobs(visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every),
+                        r, digest, args)
+    new = len({j.key for j in jobs} - rec.completed_keys(args.dataset_root))
+    n = rec.run_jobs(args.repo_id, args.dataset_root, jobs, settings, args.workers,
+                     group=max(1, len(jobs) // (2 * args.workers)))
+    print(f"round {r}: {len(jobs)} expert segments ({new} new), dataset has {n} episodes", flush=True)
+    round_dir = args.output_dir / f"round_{r:02d}"
+    if round_dir.exists():  # an interrupted fine-tune (or one from a replaced round): lerobot-train needs it gone
+        print(f"round {r}: removing {round_dir} (not a finished round of this run) to train it again", flush=True)
+        shutil.rmtree(round_dir)
+    print(f"round {r}: fine-tuning for {args.train_steps} steps", flush=True)
+    out = fine_tune(checkpoint, args.repo_id, args.dataset_root, round_dir, args.train_steps, args.batch_size,
+                    args.device, args.num_workers)
+    return {"round": r, "start": digest, "checkpoint": str(out), "digest": checkpoint_digest(out),
+            "segments": len(jobs), "new_segments": new, "episodes": n}
+
+
+def run(args: argparse.Namespace, state: dict) -> list[dict]:
+    """The rounds up to ``--rounds`` (round 0: the starting policy's evaluation), reusing those
+    in `state` (dagger.json) that are finished and follow on from the current starting checkpoint."""
     from .dataset_tools import record as rec
 
     settings = rec.load_settings(args.dataset_root)
-    checkpoint = args.policy_path
+    rounds = {e["round"]: e for e in state["rounds"]}
     eval_seeds = list(range(args.eval_seed, args.eval_seed + args.eval_episodes))
-    history = []
-    if args.eval_episodes:
-        history.append({"round": 0, "checkpoint": str(checkpoint),
-                        **docking_rate(checkpoint, eval_seeds, args.eval_steps)})
-        print(f"round 0: docking rate {history[-1]['success_rate']:.0%}", flush=True)
-    for r in range(1, args.rounds + 1):
-        seeds = [args.seed + 1000 * r + i for i in range(args.rollouts)]
-        states = visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every)
-        jobs = [rec.EpisodeJob(f"dagger-r{r:02d}-s{seeds[0]}-{k:05d}", seed=seeds[0] + k, initial_state=tuple(s.tolist()),
-                               steps=args.segment_steps) for k, s in enumerate(states)]
-        n = rec.run_jobs(args.repo_id, args.dataset_root, jobs, settings, args.workers,
-                         group=max(1, len(jobs) // (2 * args.workers)))
-        print(f"round {r}: {len(jobs)} expert segments added, dataset has {n} episodes", flush=True)
-        checkpoint = fine_tune(checkpoint, args.repo_id, args.dataset_root, args.output_dir / f"round_{r:02d}",
-                               args.train_steps, args.batch_size, args.device, args.num_workers)
-        entry = {"round": r, "checkpoint": str(checkpoint), "segments": len(jobs)}
-        if args.eval_episodes:
+
+    def save() -> None:
+        write_atomic(args.output_dir / STATE_FILE,
+                     json.dumps({**state, "rounds": [rounds[k] for k in sorted(rounds)]}, indent=2))
+
+    def evaluate(entry: dict, checkpoint: Path) -> None:
+        if args.eval_episodes and "success_rate" not in entry:
             entry.update(docking_rate(checkpoint, eval_seeds, args.eval_steps))
-            print(f"round {r}: docking rate {entry['success_rate']:.0%}", flush=True)
-        history.append(entry)
-        (args.output_dir / "dagger.json").write_text(json.dumps(history, indent=2))
-    return history
+            save()
+        if args.eval_episodes:
+            print(f"round {entry['round']}: docking rate {entry['success_rate']:.0%}", flush=True)
+
+    save()  # first thing: a killed run's round folders are then always explained by its dagger.json
+    checkpoint, digest = args.policy_path, state["settings"]["policy_path"]
+    if args.eval_episodes:
+        rounds.setdefault(0, {"round": 0, "checkpoint": str(checkpoint), "digest": digest})
+        evaluate(rounds[0], checkpoint)
+    for r in range(1, args.rounds + 1):
+        final = args.output_dir / f"round_{r:02d}" / FINAL_CHECKPOINT
+        entry = rounds.get(r)
+        if entry is not None and entry["start"] == digest and complete(final, entry["digest"]):
+            print(f"round {r}: done before, reusing {final}", flush=True)
+        else:
+            entry = train_round(r, checkpoint, digest, settings, args)
+            # Later rounds, if any, were trained from what this round was before.
+            rounds = {k: e for k, e in rounds.items() if k < r} | {r: entry}
+            save()
+        evaluate(entry, final)
+        checkpoint, digest = final, entry["digest"]
+    return [rounds[k] for k in sorted(rounds) if k <= args.rounds]
+
+
+def resume_state(args: argparse.Namespace) -> tuple[dict | None, str | None]:
+    """The run state for ``--output-dir`` (dagger.json's, or a new one), or None and why the
+    output dir cannot be resumed with these arguments."""
+    current = {name: getattr(args, name) for name in RESUME_FLAGS}
+    current["dataset_root"] = str(args.dataset_root.resolve())
+    current["policy_path"] = checkpoint_digest(args.policy_path)  # its weights, wherever they are
+    path = args.output_dir / STATE_FILE
+    if not path.is_file():
+        if any(args.output_dir.glob("round_*")):
+            return None, f"--output-dir {args.output_dir} holds round_* folders but no {STATE_FILE}; choose another"
+        return {"settings": current, "policy_path": str(args.policy_path), "rounds": []}, None
+    try:
+        state = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        return None, f"{path}: not valid JSON ({e.msg}, line {e.lineno}); repair it or choose another --output-dir"
+    if not isinstance(state, dict) or "settings" not in state:
+        return None, f"{path} was not written by this ilsrd-dagger (no settings); choose another --output-dir"
+    saved = state["settings"]
+    that_run = {**saved, "policy_path": f"{state['policy_path']}, other weights"}
+    differ = [f"--{k.replace('_', '-')} {getattr(args, k)} (that run: {that_run.get(k)})"
+              for k in RESUME_FLAGS if saved.get(k) != current[k]]
+    if differ:
+        return None, (f"--output-dir {args.output_dir} holds a run with other settings: {', '.join(differ)}; "
+                      "rerun with that run's settings to resume it, or choose another --output-dir")
+    return state, None
 
 
 def main(argv=None) -> None:
@@ -119,14 +214,22 @@ def main(argv=None) -> None:
                  "batch_size", "workers", "eval_steps"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.eval_episodes < 0:
-        p.error(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
+    for name in ("eval_episodes", "eval_seed", "seed", "num_workers"):
+        if getattr(args, name) < 0:
+            p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not (args.dataset_root / "meta" / "info.json").is_file():
         p.error(f"--dataset-root {args.dataset_root} is not a LeRobot dataset (no meta/info.json)")
-    if not (args.policy_path / "config.json").is_file():
-        p.error(f"--policy-path {args.policy_path} is not a pretrained_model folder (no config.json)")
+    if not (args.policy_path / "config.json").is_file() or not (args.policy_path / "model.safetensors").is_file():
+        p.error(f"--policy-path {args.policy_path} is not a pretrained_model folder (no config.json/model.safetensors)")
+    state, why_not = resume_state(args)
+    if state is None:
+        p.error(why_not)
     args.output_dir.mkdir(parents=True, exist_ok=True)
-    run(args)
+    try:
+        run(args, state)
+    except subprocess.CalledProcessError as e:
+        sys.exit(f"ilsrd-dagger: error: {Path(e.cmd[0]).name} exited with status {e.returncode} (its output is above); "
+                 "rerun the same command to resume")
 
 
 if __name__ == "__main__":
