@@ -3,24 +3,40 @@
 Each episode (or group of short episodes) is recorded by a worker into its own small
 LeRobotDataset under ``<root>.parts/<key>`` (e.g. ``seed-000007``; finalized, then renamed into
 place: a part either exists whole or not at all), and the parts are merged into ``<root>`` with
-LeRobot's `aggregate_datasets`.
-So Ctrl-C or a killed worker loses at most the episodes in flight, ``<root>`` is always a
-loadable dataset, and ``--resume`` merges what is there with what is still to record.
+LeRobot's `aggregate_datasets`. ``--resume`` merges what is there with what is still to record.
 
-Per-episode metadata (seed, initial state, solver failures, status, docking, CS, SEC, ...)
-is kept beside LeRobot's own files in ``meta/ilsrd_episodes.jsonl``, one line per episode in
-episode-index order; the recording settings are in ``meta/ilsrd_recording.json``.
+Per-episode metadata (seed, initial state, solver failures, status, docking, CS, SEC, the
+settings digest, ...) is kept beside LeRobot's own files in ``meta/ilsrd_episodes.jsonl``, one
+line per episode in episode-index order; the recording settings are in ``meta/ilsrd_recording.json``.
+
+Reliability. A run holds an advisory lock on ``<root>.lock`` (released by the kernel when its
+holder dies, so a stale lock file never blocks): a second recorder on the same root refuses to
+start. One Ctrl-C stops scheduling, drops the episodes in flight, merges the finished parts and
+exits with status 130, saying how many episodes are saved; a second Ctrl-C skips that merge and
+exits at once (``<root>`` stays as it was, the finished parts wait in ``<root>.parts``). Workers
+ignore Ctrl-C and die with the recorder, even when it is killed with kill -9. A kill at any
+moment (kill -9, OOM, crash) loses at most the parts in flight: the merged dataset is built
+beside ``<root>`` and swapped in by two renames, the previous one is deleted only after its
+replacement is in place, and the next run finishes a swap that was cut short and discards the
+parts that were already merged. On every run the root and the parts are checked (parquet files
+readable, frame counts matching the episode metadata): a damaged root is an error naming the
+file, a damaged part is discarded and recorded again, and a part recorded with other settings
+is refused. Not covered: power loss (files are not fsynced).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
 import re
 import shutil
+import signal
 import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
@@ -31,10 +47,17 @@ import numpy as np
 from ..envs import dynamics as dyn
 from ..envs import metrics
 from ..envs.docking_env import TASK_DESCRIPTION
+from .provenance import CorruptFileError, read_jsonl, settings_digest
 
 FPS = 10
 EPISODES_FILE = "meta/ilsrd_episodes.jsonl"
 SETTINGS_FILE = "meta/ilsrd_recording.json"
+# Test hook: ILSRD_FAULT_AT=<point> kills the recorder there (os._exit(137), as kill -9 would); the
+# points, in merge order: staging aggregated; merged copy complete (<root>.new); root moved to
+# <root>.old; merged copy in place; <root>.old removed; first merged part removed.
+FAULT_ENV = "ILSRD_FAULT_AT"
+FAULT_POINTS = ("merge-aggregated", "merge-staged", "merge-root-moved", "merge-swapped", "merge-old-removed",
+                "merge-part-removed")
 REPO_ID_PATTERN = re.compile(r"^[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*$")
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": (dyn.STATE_DIM,), "names": list(dyn.STATE_NAMES)},
@@ -141,7 +164,8 @@ def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: P
     tmp = part_dir.with_name(part_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=FEATURES, root=tmp, use_videos=False)
-    metas = [_record_episode(ds, env, expert, job, settings, position) for job in jobs]
+    digest = settings_digest(asdict(settings))
+    metas = [{**_record_episode(ds, env, expert, job, settings, position), "settings_digest": digest} for job in jobs]
     ds.finalize()
     (tmp / EPISODES_FILE).write_text("".join(json.dumps(m) + "\n" for m in metas))
     os.replace(tmp, part_dir)
@@ -185,11 +209,15 @@ def _record_episode(ds, env, expert, job: EpisodeJob, settings: RecordingSetting
 
 # --------------------------------------------------------------------------- bookkeeping
 def parts_dir(root: Path) -> Path:
-    return root.with_name(root.name + ".parts")
+    return _sibling(root, ".parts")
+
+
+def _sibling(root: Path, suffix: str) -> Path:
+    return root.with_name(root.name + suffix)
 
 
 def completed_parts(root: Path) -> dict[str, Path]:
-    """Finished parts (half-written ``.tmp`` ones are not listed) by name, in name order."""
+    """Finished parts (half-written or half-deleted ``.tmp`` ones are not listed) by name, in name order."""
     pdir = parts_dir(root)
     if not pdir.is_dir():
         return {}
@@ -197,7 +225,7 @@ def completed_parts(root: Path) -> dict[str, Path]:
 
 
 def part_episodes(part: Path) -> list[dict]:
-    return [json.loads(line) for line in (part / EPISODES_FILE).read_text().splitlines() if line.strip()]
+    return read_jsonl(part / EPISODES_FILE)
 
 
 def completed_keys(root: Path) -> set[str]:
@@ -207,37 +235,160 @@ def completed_keys(root: Path) -> set[str]:
 
 
 def recorded_episodes(root: Path) -> list[dict]:
-    path = root / EPISODES_FILE
-    if not path.is_file():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return read_jsonl(root / EPISODES_FILE)
+
+
+def _fault_point(name: str) -> None:
+    if os.environ.get(FAULT_ENV) == name:
+        os._exit(137)
+
+
+def _discard(part: Path) -> None:
+    """Delete a part so that a kill midway cannot leave a half-deleted part that looks finished."""
+    trash = part.with_name(part.name + ".tmp")
+    shutil.rmtree(trash, ignore_errors=True)
+    os.replace(part, trash)
+    shutil.rmtree(trash)
+
+
+@contextlib.contextmanager
+def _sigint_deferred():
+    """Hold back Ctrl-C for a few system calls (it is raised right after them)."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def _swap(root: Path, new: Path, old: Path) -> None:
+    """Put the complete dataset `new` in place of `root`, which is kept as `old`."""
+    with _sigint_deferred():
+        if root.exists():
+            os.replace(root, old)
+            _fault_point("merge-root-moved")
+        os.replace(new, root)
+
+
+def recover(root: Path) -> None:
+    """Finish a merge (or `create_root`) cut short: drop its incomplete staging copy, complete its
+    swap, and delete the previous root only once the merged one is in place."""
+    staging, new, old = (_sibling(root, s) for s in (".staging", ".new", ".old"))
+    shutil.rmtree(staging, ignore_errors=True)
+    if new.exists():
+        _swap(root, new, old)
+    elif old.exists() and not root.exists():  # left by recorders before <root>.new, killed between renames
+        os.replace(old, root)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def merge(root: Path, repo_id: str) -> int:
-    """Merge ``<root>`` (if any) and all finished parts into ``<root>``; returns episode count."""
+    """Merge ``<root>`` (if any) and all finished parts into ``<root>``; returns episode count.
+
+    Crash-safe at every point: the merged copy is built in ``<root>.staging``, renamed to
+    ``<root>.new`` once complete and swapped in; only then are the previous root (kept as
+    ``<root>.old``) and the merged parts deleted. A merge cut short is finished by `recover`, and
+    parts already in the root (a merge killed before deleting them) are discarded, not merged again.
+    """
     from lerobot.datasets.aggregate import aggregate_datasets
 
-    parts = completed_parts(root)
-    if not parts:
-        return len(recorded_episodes(root))
+    recover(root)
     existing = recorded_episodes(root)
-    sources = ([root] if existing else []) + list(parts.values())
-    episodes = existing + [e for part in parts.values() for e in part_episodes(part)]
-    staging = root.with_name(root.name + ".merging")
-    shutil.rmtree(staging, ignore_errors=True)
+    merged = {e["key"] for e in existing}
+    parts = {}
+    for part in completed_parts(root).values():
+        episodes = part_episodes(part)
+        if merged.isdisjoint(e["key"] for e in episodes):
+            parts[part] = episodes
+        else:
+            tqdm_write(f"{part}: already merged into {root}; removing it")
+            _discard(part)
+    if not parts:
+        return len(existing)
+    sources = ([root] if existing else []) + list(parts)
+    episodes = existing + [e for eps in parts.values() for e in eps]
+    staging, new, old = (_sibling(root, s) for s in (".staging", ".new", ".old"))
     aggregate_datasets(repo_ids=[repo_id] * len(sources), aggr_repo_id=repo_id, roots=sources, aggr_root=staging)
+    _fault_point("merge-aggregated")
     (staging / EPISODES_FILE).write_text("".join(json.dumps(e) + "\n" for e in episodes))
     shutil.copy(root / SETTINGS_FILE, staging / SETTINGS_FILE)
     write_card(staging, repo_id, episodes)
-    # Swap in the merged dataset; the old one is removed only once the new one is complete.
-    old = root.with_name(root.name + ".old")
-    shutil.rmtree(old, ignore_errors=True)
-    os.replace(root, old)
-    os.replace(staging, root)
+    os.replace(staging, new)
+    _fault_point("merge-staged")
+    _swap(root, new, old)
+    _fault_point("merge-swapped")
     shutil.rmtree(old)
-    for p in parts.values():
-        shutil.rmtree(p)
+    _fault_point("merge-old-removed")
+    for part in parts:
+        _discard(part)
+        _fault_point("merge-part-removed")
     return len(episodes)
+
+
+def check_dataset(path: Path) -> list[dict]:
+    """The episode metadata of the recorder's dataset at `path`, once every parquet file in it
+    has been read and LeRobot's episode and frame counts match the metadata and the data files;
+    `CorruptFileError` naming the file otherwise."""
+    import pyarrow.parquet as pq
+
+    episodes = read_jsonl(path / EPISODES_FILE)
+    info_file = path / "meta" / "info.json"
+    try:
+        info = json.loads(info_file.read_text())
+        counts = info["total_episodes"], info["total_frames"]
+    except (OSError, ValueError, KeyError) as e:
+        raise CorruptFileError(f"{info_file}: unreadable LeRobot metadata ({e!r})") from None
+    frames = 0
+    for file in sorted(path.rglob("*.parquet")):
+        try:
+            rows = pq.read_table(file).num_rows
+        except (OSError, ValueError) as e:  # pyarrow's errors subclass these
+            raise CorruptFileError(f"{file}: unreadable parquet file ({e})") from None
+        frames += rows if file.is_relative_to(path / "data") else 0
+    expected = len(episodes), sum(e["length"] for e in episodes)
+    if counts != expected or frames != expected[1]:
+        raise CorruptFileError(f"{info_file} lists {counts[0]} episodes of {counts[1]} frames, {path / EPISODES_FILE} "
+                               f"{expected[0]} of {expected[1]} frames, and the data files hold {frames} frames")
+    return episodes
+
+
+def check(root: Path, settings: RecordingSettings) -> None:
+    """Before recording into `root`: check it (`check_dataset`) and its finished parts; a damaged
+    part is discarded (its episodes are recorded again), one recorded with other settings refused."""
+    check_dataset(root)
+    digest = settings_digest(asdict(settings))
+    for part in completed_parts(root).values():
+        try:
+            episodes = check_dataset(part)
+        except CorruptFileError as e:
+            tqdm_write(f"warning: discarding the damaged part {part} (recorded again): {e}")
+            _discard(part)
+            continue
+        other = {e.get("settings_digest") for e in episodes} - {digest}
+        if other:
+            raise ValueError(f"part {part} was recorded with other settings (digest {', '.join(map(str, other))}; "
+                             f"these settings: {digest}): delete it to record its episodes again with these settings")
+
+
+@contextlib.contextmanager
+def root_lock(root: Path):
+    """Hold the advisory lock ``<root>.lock`` for the block, or fail at once if another process
+    holds it (the kernel drops a lock when its holder dies: a leftover lock file never blocks)."""
+    import fcntl
+
+    lock = _sibling(root, ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            raise RuntimeError(f"--root {root} is being recorded by another process (pid {f.read().strip() or '?'}, "
+                               f"lock {lock}); wait for it to finish or stop it") from None
+        f.truncate(0)
+        f.write(str(os.getpid()))
+        f.flush()
+        yield
 
 
 def write_card(root: Path, repo_id: str, episodes: list[dict]) -> None:
@@ -258,16 +409,26 @@ def write_card(root: Path, repo_id: str, episodes: list[dict]) -> None:
 
 
 def create_root(root: Path, repo_id: str, settings: RecordingSettings) -> None:
-    """An empty LeRobotDataset at `root` with the recording settings, so merges have a base."""
+    """An empty LeRobotDataset at `root` with the recording settings, so merges have a base
+    (built aside and renamed into place: a kill leaves no half-made root)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=FEATURES, root=root, use_videos=False)
+    staging = _sibling(root, ".staging")
+    shutil.rmtree(staging, ignore_errors=True)
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=FEATURES, root=staging, use_videos=False)
     ds.finalize()
-    (root / SETTINGS_FILE).write_text(json.dumps(asdict(settings)))
+    (staging / SETTINGS_FILE).write_text(json.dumps(asdict(settings)))
+    os.replace(staging, root)
 
 
 def load_settings(root: Path) -> RecordingSettings:
-    saved = json.loads((root / SETTINGS_FILE).read_text())
+    path = root / SETTINGS_FILE
+    try:
+        saved = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CorruptFileError(f"{root} is not an ilsrd-record dataset: it has no {SETTINGS_FILE}") from None
+    except ValueError as e:
+        raise CorruptFileError(f"{path}: not valid JSON ({e})") from None
     return RecordingSettings(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})
 
 
@@ -277,18 +438,22 @@ def record(repo_id: str, root: Path, num_episodes: int, seed: int, settings: Rec
     """Record until the episodes for seeds seed … seed+num_episodes−1 (the paper's starts) and
     `coverage_episodes` coverage episodes (seeds from `seed` too) all exist; returns the
     dataset's episode count."""
-    if root.exists() and not resume:
-        raise FileExistsError(f"--root {root} already exists: pass --resume to continue it, or choose another root")
-    if resume and root.exists():
-        if load_settings(root) != settings:
-            raise ValueError(f"--resume with different settings: dataset has {load_settings(root)}, asked for {settings}")
-    else:
-        create_root(root, repo_id, settings)
-    n = run_jobs(repo_id, root, seed_jobs(seed, num_episodes), settings, workers)
-    if coverage_episodes:
-        # Short episodes are grouped: a part then holds about one full episode's frames.
-        n = run_jobs(repo_id, root, coverage_jobs(seed, coverage_episodes, settings), settings, workers,
-                     group=max(1, settings.episode_steps // settings.coverage_steps))
+    with root_lock(root):
+        recover(root)
+        if root.exists() and not resume:
+            raise FileExistsError(f"--root {root} already exists: pass --resume to continue it, or choose another root")
+        if resume and root.exists():
+            if load_settings(root) != settings:
+                raise ValueError(f"--resume with different settings: dataset has {load_settings(root)}, "
+                                 f"asked for {settings}")
+        else:
+            create_root(root, repo_id, settings)
+        check(root, settings)
+        n = _run_jobs(repo_id, root, seed_jobs(seed, num_episodes), settings, workers)
+        if coverage_episodes:
+            # Short episodes are grouped: a part then holds about one full episode's frames.
+            n = _run_jobs(repo_id, root, coverage_jobs(seed, coverage_episodes, settings), settings, workers,
+                          group=max(1, settings.episode_steps // settings.coverage_steps))
     return n
 
 
@@ -297,6 +462,15 @@ def run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: Recordi
     """Record the jobs not yet in `root` (or its parts), `group` episodes per part, and merge;
     returns the episode count. Parts are the unit of loss on a kill and of merge cost (about
     a second each), so short episodes (expert relabelling) are best grouped."""
+    with root_lock(root):
+        recover(root)
+        check(root, settings)
+        return _run_jobs(repo_id, root, jobs, settings, workers, group)
+
+
+def _run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: RecordingSettings,
+              workers: int = 1, group: int = 1) -> int:
+    """`run_jobs` once the lock is held and the root checked."""
     from tqdm import tqdm
 
     parts_dir(root).mkdir(parents=True, exist_ok=True)
@@ -312,29 +486,53 @@ def run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: Recordi
                 overall.set_postfix(docked=metas[-1]["docked"])
         else:
             _record_in_pool(groups, settings, root, repo_id, workers, overall)
-    except KeyboardInterrupt:
         overall.close()
         n = merge(root, repo_id)
-        print(f"\ninterrupted: {n} episodes saved in {root}; rerun with --resume to continue", file=sys.stderr)
+    except KeyboardInterrupt:
+        overall.close()
+        tqdm_write("\ninterrupted: merging the finished parts (Ctrl-C again to skip)")
+        with contextlib.suppress(KeyboardInterrupt):  # then the root stays as it was; --resume merges
+            merge(root, repo_id)
+        waiting = f" (and {parts_dir(root)})" if completed_parts(root) else ""
+        tqdm_write(f"interrupted: {len(completed_keys(root))} episodes saved in {root}{waiting}; "
+                   "rerun with --resume to continue")
         raise
-    overall.close()
-    n = merge(root, repo_id)
     shutil.rmtree(parts_dir(root), ignore_errors=True)
     return n
 
 
+def _worker_init(recorder_pid: int) -> None:
+    """Pool workers leave Ctrl-C to the recorder and die with it, even when it is killed -9
+    (they would otherwise go on recording, reparented, and block forever on their results)."""
+    from tqdm import tqdm
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # tqdm's default lock is a multiprocessing one (a process's own, with spawn) that a killed
+    # worker leaves registered: the resource tracker would warn of a "leaked semaphore".
+    tqdm.set_lock(threading.RLock())
+
+    def watchdog():
+        while os.getppid() == recorder_pid:
+            time.sleep(0.2)
+        os._exit(1)
+
+    threading.Thread(target=watchdog, daemon=True).start()
+
+
 def _record_in_pool(groups, settings, root, repo_id, workers, overall) -> None:
     """Parts in `workers` processes; a pool broken by a killed worker is restarted once per
-    lost part (the parts in flight are recorded again from their seeds)."""
+    lost part (the parts in flight are recorded again from their seeds). Ctrl-C drops the
+    parts in flight and the queue at once."""
     import multiprocessing as mp
 
     remaining = list(groups)
     retries = {g[0].key: 1 for g in groups}
     while remaining:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(record_part, g, settings, parts_dir(root) / g[0].key, repo_id,
-                                   1 + i % workers): g for i, g in enumerate(remaining)}
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init, initargs=(os.getpid(),)) as pool:
             try:
+                futures = {pool.submit(record_part, g, settings, parts_dir(root) / g[0].key, repo_id,
+                                       1 + i % workers): g for i, g in enumerate(remaining)}
                 for fut in as_completed(futures):
                     metas = fut.result()
                     remaining.remove(futures[fut])
@@ -348,6 +546,12 @@ def _record_in_pool(groups, settings, root, repo_id, workers, overall) -> None:
                         raise RuntimeError(f"part {g[0].key} killed its worker twice; giving up") from None
                 remaining = lost
                 tqdm_write(f"a worker died; re-recording {len(lost)} part(s) in flight")
+            except KeyboardInterrupt:
+                processes = list(pool._processes.values())  # no public way before Python 3.14's kill_workers()
+                pool.shutdown(wait=False, cancel_futures=True)
+                for proc in processes:
+                    proc.kill()
+                raise
 
 
 def tqdm_write(msg: str) -> None:
@@ -392,10 +596,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resume", action="store_true", help="continue an existing root to --num-episodes")
     p.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
     args = p.parse_args(argv)
+    for name in ("obs_noise_std", "action_noise_std", "separation_range", "max_initial_rate", "coverage_range",
+                 "max_initial_speed"):
+        if not np.isfinite(getattr(args, name)).all():
+            p.error(f"--{name.replace('_', '-')} must be finite, got {getattr(args, name)}")
     for name in ("episode_steps", "workers", "coverage_steps"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("obs_noise_std", "max_initial_rate", "max_initial_speed"):
+    for name in ("seed", "obs_noise_std", "max_initial_rate", "max_initial_speed"):
         if not getattr(args, name) >= 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if min(args.action_noise_std) < 0:
@@ -415,20 +623,31 @@ def parse_args(argv=None) -> argparse.Namespace:
     parent = next(p_ for p_ in [args.root, *args.root.parents] if p_.exists())
     if not (parent.is_dir() and os.access(parent, os.W_OK | os.X_OK)):
         p.error(f"--root {args.root} is not writable ({parent} is not a writable directory)")
+    args.settings = RecordingSettings(
+        expert=args.expert, episode_steps=args.episode_steps, obs_noise_std=args.obs_noise_std,
+        action_noise_std=tuple(args.action_noise_std), separation_range=tuple(args.separation_range),
+        max_initial_rate=args.max_initial_rate, coverage_steps=args.coverage_steps,
+        coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed)
+    try:
+        env = args.settings.make_env().unwrapped
+    except ValueError as e:
+        p.error(f"the env rejects these settings: {e}")
+    # Coverage starts (which the env does not draw) beyond its limits would end at their first step.
+    for name, value, limit, what in (("coverage_range", args.coverage_range[1], env.max_distance, "max_distance"),
+                                     ("max_initial_speed", args.max_initial_speed, env.max_speed, "max_speed")):
+        if not value < limit:
+            p.error(f"--{name.replace('_', '-')} must stay below the env's {what} ({limit:g}), "
+                    f"got {getattr(args, name)}")
+    env.close()
     return args
 
 
 def main(argv=None) -> None:
     args = parse_args(argv)
-    settings = RecordingSettings(expert=args.expert, episode_steps=args.episode_steps,
-                                 obs_noise_std=args.obs_noise_std, action_noise_std=tuple(args.action_noise_std),
-                                 separation_range=tuple(args.separation_range),
-                                 max_initial_rate=args.max_initial_rate, coverage_steps=args.coverage_steps,
-                                 coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed)
     try:
-        n = record(args.repo_id, args.root, args.num_episodes, args.seed, settings, args.workers, args.resume,
+        n = record(args.repo_id, args.root, args.num_episodes, args.seed, args.settings, args.workers, args.resume,
                    args.coverage_episodes)
-    except (FileExistsError, ValueError) as e:
+    except (OSError, ValueError, RuntimeError) as e:  # bad root, damaged file, locked root, worker crash
         sys.exit(f"ilsrd-record: error: {e}")
     except KeyboardInterrupt:
         sys.exit(130)
