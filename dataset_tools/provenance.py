@@ -17,6 +17,9 @@ import sys
 from pathlib import Path
 
 CHECKPOINT_FILES = ("config.json", "model.safetensors")
+# The processors' state (normalisation stats) decides the actions as much as the weights do.
+PROCESSOR_GLOB = "policy_*processor*"
+DATASET_FILES = ("meta/info.json", "meta/stats.json", "meta/ilsrd_episodes.jsonl")
 
 
 class CorruptFileError(ValueError):
@@ -29,13 +32,7 @@ def settings_digest(settings: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def checkpoint_digest(path: str | Path) -> str:
-    """A short hash of a `pretrained_model` folder's config and weights (its identity, wherever
-    it is copied); for a file checkpoint (an RL actor), of the file."""
-    path = Path(path)
-    files = [path] if path.is_file() else [path / name for name in CHECKPOINT_FILES if (path / name).is_file()]
-    if not files:
-        raise FileNotFoundError(f"checkpoint {path} has none of {CHECKPOINT_FILES}")
+def _files_digest(files: list[Path]) -> str:
     h = hashlib.sha256()
     for f in files:
         h.update(f.name.encode())
@@ -43,6 +40,27 @@ def checkpoint_digest(path: str | Path) -> str:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()[:16]
+
+
+def checkpoint_digest(path: str | Path) -> str:
+    """A short hash of a `pretrained_model` folder's config, weights and processor state (its
+    identity, wherever it is copied); for a file checkpoint (an RL actor), of the file."""
+    path = Path(path)
+    if path.is_file():
+        return _files_digest([path])
+    files = [path / name for name in CHECKPOINT_FILES if (path / name).is_file()]
+    if not files:
+        raise FileNotFoundError(f"checkpoint {path} has none of {CHECKPOINT_FILES}")
+    return _files_digest(files + sorted(path.glob(PROCESSOR_GLOB)))
+
+
+def dataset_digest(root: str | Path) -> str:
+    """A short hash of a LeRobot dataset's metadata (info, stats, per-episode log): it changes
+    whenever episodes are added or re-recorded."""
+    files = [Path(root) / name for name in DATASET_FILES if (Path(root) / name).is_file()]
+    if not files:
+        raise FileNotFoundError(f"{root} is not a LeRobot dataset (none of {DATASET_FILES})")
+    return _files_digest(files)
 
 
 def _complete_text(path: Path) -> tuple[str, bool]:

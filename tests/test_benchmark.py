@@ -1,6 +1,7 @@
 """ilsrd-benchmark on a tiny run: table, JSON and figures, metrics equal to the metrics module's."""
 
 import json
+import subprocess
 from pathlib import Path
 
 import gymnasium as gym
@@ -62,7 +63,7 @@ def test_bad_arguments_are_clear_errors(argv, match, capsys):
 
 
 def test_ablation_trains_and_scores_a_variant(tiny_dataset, tmp_path):
-    from conftest import BIN, REPO, run
+    from conftest import BIN, ENV, REPO, run
 
     out = tmp_path / "abl"
     run([BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, "--repo-id", REPO, "--variants",
@@ -73,3 +74,8 @@ def test_ablation_trains_and_scores_a_variant(tiny_dataset, tmp_path):
     cfg = json.loads((out / "zero_initial_target" / "train" / "checkpoints" / "last" / "pretrained_model"
                       / "config.json").read_text())
     assert cfg["decoder_target"] == "zero"
+    argv = [BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, "--repo-id", REPO, "--variants",
+            "Zero Initial Target", "--steps", "3", "--initial-states", "1", "--episode-steps", "30", "--output-dir", out]
+    again = subprocess.run([str(a) for a in argv], cwd=Path(__file__).parents[1], env=ENV, capture_output=True,
+                           text=True, timeout=300)
+    assert again.returncode != 0 and "trained with other steps" in again.stderr  # never mixed with the 2-step one

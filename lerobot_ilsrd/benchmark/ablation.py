@@ -2,16 +2,22 @@
 
 Each variant is the base `lerobot-train` config plus `--policy.*` overrides: chunk lengths,
 the zero and learnable decoder targets, and no temporal aggregation. Every variant is trained
-with `lerobot-train` and scored by the benchmark on the `paper` protocol; a finished variant
-(checkpoint present, episodes scored) is not redone when the command is rerun.
+with `lerobot-train` and scored by the benchmark on the `paper` protocol. A rerun reuses a
+variant's checkpoint only if it was trained from the same base config, overrides, steps and
+dataset (``<variant>/variant.json``; other settings are refused), and its episodes only under
+the benchmark's keys (same checkpoint digest and protocol).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import subprocess
+import sys
 from pathlib import Path
 
+from ..dataset_tools.provenance import dataset_digest, write_atomic
 from ..lerobot_cli import command, offline_env
 from . import report
 from .protocols import make_protocol
@@ -37,16 +43,31 @@ def slug(name: str) -> str:
 
 
 def train_variant(name: str, overrides: dict, args, out: Path) -> Path:
+    """`lerobot-train` for one variant, unless its checkpoint exists from the same base config,
+    overrides, steps and dataset (recorded in ``variant.json``); other settings are refused."""
     checkpoint = out / "train" / "checkpoints" / "last" / "pretrained_model"
-    if (checkpoint / "model.safetensors").is_file():
-        return checkpoint
+    settings = {"variant": name, "overrides": overrides, "steps": args.steps, "device": args.device,
+                "config": json.loads(args.config_path.read_text()), "dataset": dataset_digest(args.dataset_root)}
+    record = out / "variant.json"
+    if record.is_file():
+        previous = json.loads(record.read_text())
+        if previous != settings:
+            differ = sorted(k for k in settings if previous.get(k) != settings[k])
+            sys.exit(f"ilsrd-ablation: error: {out} holds variant {name!r} trained with other {', '.join(differ)}; "
+                     "use another --output-dir or remove it")
+        if (checkpoint / "model.safetensors").is_file():
+            return checkpoint
+    shutil.rmtree(out / "train", ignore_errors=True)  # an interrupted training starts again
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(record, json.dumps(settings, indent=1))
     cmd = command("lerobot-train", f"--config_path={args.config_path}", f"--dataset.repo_id={args.repo_id}",
                   f"--dataset.root={args.dataset_root}", f"--output_dir={out / 'train'}",
                   f"--policy.device={args.device}", f"--job_name={slug(name)}")
     cmd += [f"--steps={args.steps}"] if args.steps else []
     cmd += [f"--policy.{k}={v}" for k, v in overrides.items()]
     print(f"[ablation] training {name}: {' '.join(cmd[1:])}", flush=True)
-    subprocess.run(cmd, check=True, env=offline_env())
+    if subprocess.run(cmd, env=offline_env()).returncode:
+        sys.exit(f"ilsrd-ablation: error: lerobot-train failed for variant {name!r} (its output is above)")
     return checkpoint
 
 
@@ -78,6 +99,8 @@ def main(argv=None) -> None:
         if unknown:
             p.error(f"--variants: unknown {unknown}; the {args.preset} preset has {list(variants)}")
         variants = {v: variants[v] for v in wanted}
+    if not (args.dataset_root / "meta" / "info.json").is_file():
+        p.error(f"--dataset-root {args.dataset_root} is not a LeRobot dataset (no meta/info.json)")
     if args.steps is not None and args.steps < 1:
         p.error(f"--steps must be >= 1, got {args.steps}")
     torch.set_num_threads(1)
@@ -87,8 +110,8 @@ def main(argv=None) -> None:
     for name, overrides in variants.items():
         out = args.output_dir / slug(name)
         checkpoint = train_variant(name, overrides, args, out)
-        evaluate("ilsrd", checkpoint, protocol, out, args.episode_steps, 25, load_done(out))
-        rows[name] = [r["metrics"] for r in load_done(out).values()]
+        rows[name] = [r["metrics"] for r in evaluate("ilsrd", checkpoint, protocol, out, args.episode_steps, 25,
+                                                     load_done(out))]
     text = f"# Ablation ({args.preset} preset, paper protocol)\n\n{report.table(rows)}\n"
     (args.output_dir / "ablation.md").write_text(text)
     print(text)
