@@ -45,11 +45,13 @@ from pathlib import Path
 import numpy as np
 
 from ..envs import dynamics as dyn
+from . import seeds
 from ..envs import metrics
 from ..envs.docking_env import TASK_DESCRIPTION
 from .provenance import CorruptFileError, read_jsonl, settings_digest
 
 FPS = 10
+_LEROBOT_EMBED_IMAGES = None  # LeRobot's own, kept for datasets with image features
 EPISODES_FILE = "meta/ilsrd_episodes.jsonl"
 SETTINGS_FILE = "meta/ilsrd_recording.json"
 # Test hook: ILSRD_FAULT_AT=<point> kills the recorder there (os._exit(137), as kill -9 would); the
@@ -125,13 +127,26 @@ def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.
 
 
 def seed_jobs(seed: int, num_episodes: int) -> list[EpisodeJob]:
+    """Episodes from the paper's start distribution, env seeds seed … (the `record` range)."""
     return [EpisodeJob(f"seed-{s:06d}", s) for s in range(seed, seed + num_episodes)]
 
 
 def coverage_jobs(seed: int, num_episodes: int, settings: RecordingSettings) -> list[EpisodeJob]:
-    """Short episodes from `coverage_start` states (drawn from the seed, so resumable)."""
-    return [EpisodeJob(f"coverage-{s:06d}", s, tuple(coverage_start(np.random.default_rng([s, 2]), settings).tolist()),
-                       settings.coverage_steps) for s in range(seed, seed + num_episodes)]
+    """Short episodes from `coverage_start` states, drawn from env seeds first("coverage") + seed …
+    (their own range, so no coverage start shares a seed with a paper-start episode; resumable)."""
+    first = seeds.first("coverage") + seed
+    return [EpisodeJob(f"coverage-{s:07d}", s, tuple(coverage_start(np.random.default_rng([s, 2]), settings).tolist()),
+                       settings.coverage_steps) for s in range(first, first + num_episodes)]
+
+
+def _embed_images_if_any(dataset):
+    """LeRobot's `embed_images` is a per-row `datasets.map` (≈1 ms a frame, as long as the MPC
+    solve) that only image features need; state-only episodes are saved as they are."""
+    import datasets
+
+    if any(isinstance(f, datasets.Image) for f in dataset.features.values()):
+        return _LEROBOT_EMBED_IMAGES(dataset)
+    return dataset
 
 
 def make_expert(name: str, env):
@@ -155,6 +170,11 @@ def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: P
     import lerobot_ilsrd  # noqa: F401  (registers the env in spawned workers)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    import lerobot.datasets.dataset_writer as writer
+
+    global _LEROBOT_EMBED_IMAGES
+    if writer.embed_images is not _embed_images_if_any:
+        _LEROBOT_EMBED_IMAGES, writer.embed_images = writer.embed_images, _embed_images_if_any
     datasets.disable_progress_bars()
     # State-only datasets never decode video: the video-backend warning is noise here.
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
@@ -575,7 +595,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "dir for the repo id, $HF_LEROBOT_HOME/<repo-id>)")
     p.add_argument("--num-episodes", type=int, default=50)
     p.add_argument("--episode-steps", type=int, default=2500)
-    p.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed+i")
+    p.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed+i (coverage episode i: "
+                   "1,000,000+seed+i; see lerobot_ilsrd.dataset_tools.seeds)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--expert", choices=("mpc", "pd"), default="mpc")
     p.add_argument("--obs-noise-std", type=float, default=0.0, help="sensor noise std on every state component")
@@ -606,6 +627,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in ("seed", "obs_noise_std", "max_initial_rate", "max_initial_speed"):
         if not getattr(args, name) >= 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    try:
+        seeds.check("record", args.seed, args.num_episodes)
+        seeds.check("coverage", seeds.first("coverage") + args.seed, args.coverage_episodes,
+                    f"--seed {args.seed} (coverage seeds {seeds.first('coverage')} + seed …):")
+    except ValueError as e:
+        p.error(str(e))
     if min(args.action_noise_std) < 0:
         p.error(f"--action-noise-std must be >= 0, got {args.action_noise_std}")
     lo, hi = args.separation_range

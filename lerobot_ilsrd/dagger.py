@@ -26,10 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .dataset_tools import seeds as seed_ranges
 from .dataset_tools.provenance import checkpoint_digest, settings_digest, write_atomic
 from .lerobot_cli import command, offline_env
 
 STATE_FILE = "dagger.json"
+ROUND_SEED_STRIDE = 1000  # round r rolls the policy out from seeds seed + 1000·r + i
 FINAL_CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 # What a rerun must share with the run in --output-dir (not --rounds, nor the process counts).
 RESUME_FLAGS = ("dataset_root", "repo_id", "policy_path", "rollouts", "rollout_steps", "label_every", "segment_steps",
@@ -104,7 +106,7 @@ def train_round(r: int, checkpoint: Path, digest: str, settings, args) -> dict:
     fine-tune it into ``round_<r>``; returns the round's record (without evaluation)."""
     from .dataset_tools import record as rec
 
-    seeds = [args.seed + 1000 * r + i for i in range(args.rollouts)]
+    seeds = [args.seed + ROUND_SEED_STRIDE * r + i for i in range(args.rollouts)]
     jobs = segment_jobs(visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every),
                         r, digest, args)
     new = len({j.key for j in jobs} - rec.completed_keys(args.dataset_root))
@@ -203,9 +205,11 @@ def main(argv=None) -> None:
     p.add_argument("--train-steps", type=int, default=4000)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--eval-episodes", type=int, default=0, help="held-out episodes scored after each round")
-    p.add_argument("--eval-seed", type=int, default=100_000, help="as ilsrd-benchmark's heldout protocol")
+    p.add_argument("--eval-seed", type=int, default=seed_ranges.first("validation"),
+                   help="first validation seed of the per-round score (the validation range)")
     p.add_argument("--eval-steps", type=int, default=2500)
-    p.add_argument("--seed", type=int, default=500_000, help="rollout seeds, disjoint from recording seeds")
+    p.add_argument("--seed", type=int, default=seed_ranges.first("dagger"),
+                   help="first rollout seed (the dagger range, disjoint from every other role's)")
     p.add_argument("--workers", type=int, default=1, help="expert labelling processes")
     p.add_argument("--num-workers", type=int, default=1, help="lerobot-train data-loading workers")
     p.add_argument("--device", default="cpu")
@@ -217,6 +221,14 @@ def main(argv=None) -> None:
     for name in ("eval_episodes", "eval_seed", "seed", "num_workers"):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.rollouts > ROUND_SEED_STRIDE:
+        p.error(f"--rollouts must be <= {ROUND_SEED_STRIDE} (round r rolls out seeds seed+{ROUND_SEED_STRIDE}·r+i), "
+                f"got {args.rollouts}")
+    try:  # rollouts in the dagger range; per-round scores on validation seeds, never on test seeds
+        seed_ranges.check("dagger", args.seed, ROUND_SEED_STRIDE * args.rounds + args.rollouts)
+        seed_ranges.check("validation", args.eval_seed, args.eval_episodes, "--eval-seed")
+    except ValueError as e:
+        p.error(str(e))
     if not (args.dataset_root / "meta" / "info.json").is_file():
         p.error(f"--dataset-root {args.dataset_root} is not a LeRobot dataset (no meta/info.json)")
     if not (args.policy_path / "config.json").is_file() or not (args.policy_path / "model.safetensors").is_file():

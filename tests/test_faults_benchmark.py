@@ -45,11 +45,11 @@ def checkpoint_copy(src: Path, dst: Path, policy_type: str | None = None, weight
 def test_rerun_with_other_settings_recomputes_and_reports_only_its_own_rows(tmp_path):
     out = tmp_path / "bench"
     first = benchmark(out, *HELDOUT_PID)
-    assert [r["seed"] for r in first["episodes"]] == [100_000, 100_001]
+    assert [r["seed"] for r in first["episodes"]] == [300_000, 300_001]  # test seeds by default
     old_files = {r["trajectory"]: (out / r["trajectory"]).read_bytes() for r in first["episodes"]}
 
-    second = benchmark(out, *HELDOUT_PID, "--episode-steps", "30", "--seed", "7")
-    assert [(r["seed"], r["episode_steps"]) for r in second["episodes"]] == [(7, 30), (8, 30)]
+    second = benchmark(out, *HELDOUT_PID, "--episode-steps", "30", "--seed", "100007")
+    assert [(r["seed"], r["episode_steps"]) for r in second["episodes"]] == [(100_007, 30), (100_008, 30)]
     assert all(len(np.load(out / r["trajectory"])["actions"]) == 30 for r in second["episodes"])
     assert len(log_lines(out)) == 4
     assert {f: (out / f).read_bytes() for f in old_files} == old_files  # the first run's rows still hold

@@ -163,9 +163,9 @@ def test_coverage_episodes_spread_over_the_state_space_and_are_recorded(tmp_path
     root = tmp_path / "ds"
     assert rec.record(REPO, root, num_episodes=1, seed=7, settings=settings, coverage_episodes=3) == 4
     meta = rec.recorded_episodes(root)
-    assert [m["key"] for m in meta] == ["seed-000007", "coverage-000007", "coverage-000008", "coverage-000009"]
+    assert [m["key"] for m in meta] == ["seed-000007", "coverage-1000007", "coverage-1000008", "coverage-1000009"]
     assert [m["length"] for m in meta] == [10, 5, 5, 5]
-    assert np.allclose(meta[2]["initial_state"], rec.coverage_start(np.random.default_rng([8, 2]), settings))
+    assert np.allclose(meta[2]["initial_state"], rec.coverage_start(np.random.default_rng([1_000_008, 2]), settings))
     assert rec.load_settings(root) == settings
     # resuming to more coverage episodes adds only the new ones
     assert rec.record(REPO, root, num_episodes=1, seed=7, settings=settings, resume=True, coverage_episodes=4) == 5

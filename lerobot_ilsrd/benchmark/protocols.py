@@ -3,8 +3,9 @@
 * ``paper``: the paper's "5 experiments with 5 same initial states": K fixed start states
   (drawn once from the env's distribution with fixed seeds) × R runs each, 2,500 steps.
   Runs differ only in the env's noise stream, so without noise they repeat exactly.
-* ``heldout``: N episodes from the start distribution with seeds disjoint from the
-  recorder's (which uses 0 … num_episodes−1) and from `ilsrd-dagger`'s rollouts.
+* ``heldout``: N episodes from the start distribution, by default from the test seeds
+  (`dataset_tools.seeds`: disjoint from recording, coverage, DAgger rollouts and the
+  validation seeds that choices are made on).
 * ``disturbed``: the paper's starts with Gaussian sensor noise on the observed state (Table 3;
   the paper gives no level): by default `SENSOR_NOISE_STD` — 1 cm, 1 mm/s, 5e-4 per quaternion
   component (≈ 0.06°), 5e-4 rad/s, a relative-navigation grade sensor — times ``noise_scale``.
@@ -18,8 +19,10 @@ from dataclasses import dataclass, field
 
 import gymnasium as gym
 
+from ..dataset_tools import seeds
+
 PAPER_SEEDS = (20251, 20252, 20253, 20254, 20255)
-HELDOUT_SEED = 100_000
+HELDOUT_SEED = seeds.first("test")  # reported numbers; choices use the validation range
 PROTOCOLS = ("paper", "heldout", "disturbed", "mismatch")
 SENSOR_NOISE_STD = (0.01,) * 3 + (0.001,) * 3 + (5e-4,) * 4 + (5e-4,) * 3
 

@@ -22,11 +22,12 @@ import numpy as np
 
 from ..dataset_tools.provenance import (CorruptFileError, append_jsonl, checkpoint_digest, read_jsonl, settings_digest,
                                        write_atomic)
+from ..dataset_tools import seeds
 from ..envs import metrics
 from ..envs.rollout import Trajectory, rollout, rollout_batch
 from . import report
 from .controllers import CONTROLLERS, checkpoint_type, make_controller
-from .protocols import PROTOCOLS, Episode, Protocol, make_protocol
+from .protocols import HELDOUT_SEED, PROTOCOLS, Episode, Protocol, make_protocol
 
 EPISODES_FILE = "episodes.jsonl"
 
@@ -128,7 +129,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--initial-states", type=int, default=5, help="paper protocol: fixed start states")
     p.add_argument("--runs", type=int, default=5, help="paper protocol: runs per start state")
     p.add_argument("--episodes", type=int, default=20, help="heldout protocol: episodes")
-    p.add_argument("--seed", type=int, default=100_000, help="heldout protocol: first seed")
+    p.add_argument("--seed", type=int, default=HELDOUT_SEED,
+                   help="heldout protocol: first seed (test range by default; the validation range for choices)")
     p.add_argument("--noise-scale", type=float, default=1.0,
                    help="disturbed: multiple of the default sensor noise (protocols.SENSOR_NOISE_STD)")
     p.add_argument("--mass-factor", type=float, default=1.2, help="mismatch: true mass / nominal")
@@ -169,8 +171,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in ("initial_states", "runs", "episodes", "episode_steps", "batch_size"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.seed < 0:
-        p.error(f"--seed must be >= 0, got {args.seed}")
+    role = seeds.role_of(args.seed)
+    if "heldout" in args.protocols and (role not in ("validation", "test")
+                                        or seeds.role_of(args.seed + args.episodes - 1) != role):
+        p.error(f"--seed {args.seed} with --episodes {args.episodes}: heldout seeds must lie in the validation or "
+                f"test seed range ({seeds.SEED_RANGES['validation']}, {seeds.SEED_RANGES['test']})")
     if not (math.isfinite(args.noise_scale) and args.noise_scale >= 0):
         p.error(f"--noise-scale must be finite and >= 0, got {args.noise_scale}")
     for name in ("mass_factor", "inertia_factor"):
