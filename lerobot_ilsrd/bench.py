@@ -65,8 +65,9 @@ def _policy_config(preset: str):
     from lerobot.configs import FeatureType, PolicyFeature
 
     from lerobot_ilsrd.configuration_ilsrd import ILSRDConfig
+    from lerobot_ilsrd.presets import preset_path
 
-    preset_json = json.loads((Path(__file__).parents[1] / "configs" / f"ilsrd_{preset}.json").read_text())
+    preset_json = json.loads(preset_path(f"ilsrd_{preset}").read_text())
     fields = {k: v for k, v in preset_json["policy"].items() if k not in ("type", "push_to_hub")}
     fields["device"] = "cpu"
     return ILSRDConfig(input_features={"observation.state": PolicyFeature(FeatureType.STATE, (13,))},

@@ -2,7 +2,6 @@
 
 import json
 import subprocess
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -68,7 +67,7 @@ def test_ablation_trains_and_scores_a_variant(tiny_dataset, tmp_path):
     out = tmp_path / "abl"
     run([BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, "--repo-id", REPO, "--variants",
          "Zero Initial Target", "--steps", "2", "--initial-states", "1", "--episode-steps", "30",
-         "--output-dir", out], cwd=Path(__file__).parents[1])
+         "--output-dir", out], cwd=tmp_path)  # the default config is found outside the checkout
     text = (out / "ablation.md").read_text()
     assert "| Zero Initial Target |" in text
     cfg = json.loads((out / "zero_initial_target" / "train" / "checkpoints" / "last" / "pretrained_model"
@@ -76,6 +75,6 @@ def test_ablation_trains_and_scores_a_variant(tiny_dataset, tmp_path):
     assert cfg["decoder_target"] == "zero"
     argv = [BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, "--repo-id", REPO, "--variants",
             "Zero Initial Target", "--steps", "3", "--initial-states", "1", "--episode-steps", "30", "--output-dir", out]
-    again = subprocess.run([str(a) for a in argv], cwd=Path(__file__).parents[1], env=ENV, capture_output=True,
+    again = subprocess.run([str(a) for a in argv], cwd=tmp_path, env=ENV, capture_output=True,
                            text=True, timeout=300)
     assert again.returncode != 0 and "trained with other steps" in again.stderr  # never mixed with the 2-step one

@@ -1,7 +1,6 @@
 """The vanilla_bc baseline: training signal, shapes, clip, save/load, errors, config file, real lerobot-train."""
 
 import json
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -13,6 +12,7 @@ import lerobot_ilsrd  # noqa: F401
 from lerobot_ilsrd.configuration_vanilla_bc import VanillaBCConfig
 from lerobot_ilsrd.envs.checks import ConfigFieldError
 from lerobot_ilsrd.modeling_vanilla_bc import VanillaBCPolicy
+from lerobot_ilsrd.presets import preset_path
 from lerobot_ilsrd.processor_vanilla_bc import make_vanilla_bc_pre_post_processors
 
 from conftest import BIN, REPO, fit, run
@@ -22,7 +22,6 @@ FEATURES = dict(input_features={"observation.state": PolicyFeature(FeatureType.S
 STATS = {"observation.state": {"mean": np.linspace(-1, 1, 13), "std": np.linspace(0.5, 2, 13)},
          "action": {"mean": np.array([0.01, 0, -0.01, 0.5, 0, -0.5]), "std": np.array([0.05] * 3 + [2.0] * 3)}}
 LIMITS = torch.tensor([0.2, 0.2, 0.2, 8.0, 8.0, 8.0])
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def config(**kw):
@@ -97,7 +96,7 @@ def test_bad_configs_fail_at_construction(kwargs, match):
 
 
 def test_cpu_config_file_is_a_valid_vanilla_bc_config():
-    policy = json.loads((ROOT / "configs" / "vanilla_bc_cpu.json").read_text())["policy"]
+    policy = json.loads(preset_path("vanilla_bc_cpu").read_text())["policy"]
     assert policy.pop("type") == "vanilla_bc"
     cfg = VanillaBCConfig(**policy)
     assert cfg.n_layers == 5 and cfg.get_optimizer_preset().lr == policy["optimizer_lr"]

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from ..dataset_tools.provenance import dataset_digest, write_atomic
 from ..lerobot_cli import command, offline_env
+from ..presets import preset_path
 from . import report
 from .protocols import make_protocol
 from .run import evaluate, load_done
@@ -35,7 +36,6 @@ PRESETS: dict[str, dict[str, dict[str, str]]] = {
     preset: {**{f"IL-SRD({n})": {"chunk_size": str(n)} for n in chunks}, **_TARGETS_AND_AGGREGATION}
     for preset, chunks in (("cpu", (5, 10, 30)), ("paper", (100, 200, 400, 600)))
 }
-DEFAULT_CONFIGS = {"cpu": "configs/ilsrd_cpu.json", "paper": "configs/ilsrd_paper.json"}
 
 
 def slug(name: str) -> str:
@@ -80,7 +80,8 @@ def main(argv=None) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     p.add_argument("--dataset-root", type=Path, required=True)
     p.add_argument("--repo-id", default="local/spacecraft_docking_mpc")
-    p.add_argument("--config-path", type=Path, default=None, help="base lerobot-train config (default by preset)")
+    p.add_argument("--config-path", default=None,
+                   help="base lerobot-train config: a file or a preset name (default ilsrd_<--preset>)")
     p.add_argument("--variants", default=None, help="comma list of variant names (default: all of the preset)")
     p.add_argument("--steps", type=int, default=None, help="override the config's training steps")
     p.add_argument("--runs", type=int, default=1, help="paper protocol runs per start state")
@@ -89,9 +90,10 @@ def main(argv=None) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/ablation"))
     args = p.parse_args(argv)
-    args.config_path = args.config_path or Path(DEFAULT_CONFIGS[args.preset])
-    if not args.config_path.is_file():
-        p.error(f"--config-path {args.config_path} not found (run from the repository root or pass it)")
+    try:
+        args.config_path = preset_path(args.config_path or f"ilsrd_{args.preset}")
+    except ValueError as e:
+        p.error(f"--config-path: {e}")
     variants = PRESETS[args.preset]
     if args.variants:
         wanted = [v.strip() for v in args.variants.split(",")]
