@@ -154,7 +154,9 @@ def episode_metrics(states: np.ndarray, actions: np.ndarray | None, task: Dockin
 
 def summarize(episodes: list[dict]) -> dict:
     """Mean, std and count of each metric over episodes (undefined values left out):
-    ATTP = mean ttp, ATRP = mean trp; ``success_rate`` is the fraction of episodes docked."""
+    ATTP = mean ttp, ATRP = mean trp; ``success_rate`` is the fraction of episodes docked at
+    their final state, with its 95 % Wilson ``success_interval``; ``docked_any_step_rate`` the
+    fraction docked at some step (lerobot-eval's reading)."""
     keys = [k for k in episodes[0] if k != "success"] if episodes else []
     out = {}
     for k in keys:
@@ -162,4 +164,17 @@ def summarize(episodes: list[dict]) -> dict:
         out[k] = {"mean": float(np.mean(vals)) if vals else math.nan,
                   "std": float(np.std(vals)) if vals else math.nan, "n": len(vals)}
     out["success_rate"] = float(np.mean([e["success"] for e in episodes])) if episodes else math.nan
+    out["success_interval"] = wilson_interval(sum(bool(e["success"]) for e in episodes), len(episodes))
+    out["docked_any_step_rate"] = float(np.mean([e["dock_step"] is not None for e in episodes])) \
+        if episodes else math.nan
     return out
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a success rate (95 % by default); (nan, nan) for n = 0."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))

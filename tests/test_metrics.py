@@ -107,3 +107,13 @@ def test_bad_inputs_are_named():
         metrics.episode_metrics(np.full((5, 13), np.nan), None, TASK)
     with pytest.raises(ValueError, match="actions"):
         metrics.episode_metrics(np.tile(TARGET, (5, 1)), np.zeros((3, 6)), TASK)
+
+
+def test_wilson_interval_matches_published_values():
+    """Wilson 95 % intervals (Newcombe 1998, Table I: 0/20 → 0-0.161, 10/20 → 0.299-0.701)."""
+    from lerobot_ilsrd.envs.metrics import wilson_interval
+
+    assert np.allclose(wilson_interval(0, 20), (0.0, 0.1611), atol=1e-4)
+    assert np.allclose(wilson_interval(10, 20), (0.2993, 0.7007), atol=1e-4)
+    assert np.allclose(wilson_interval(20, 20), (0.8389, 1.0), atol=1e-4)
+    assert all(np.isnan(wilson_interval(0, 0)))

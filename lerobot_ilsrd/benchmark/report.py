@@ -34,12 +34,15 @@ def cell(summary: dict, key: str, fmt: str) -> str:
 
 def table(rows: dict[str, list[dict]]) -> str:
     """Markdown table: one row per controller label, mean ± std over its episodes."""
-    head = "| Metrics | " + " | ".join(c[1] for c in COLUMNS) + " | success |"
-    lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
+    head = ("| Metrics | " + " | ".join(c[1] for c in COLUMNS)
+            + " | docked at the end [95 % CI] | docked at any step |")
+    lines = [head, "|" + "---|" * (len(COLUMNS) + 3)]
     for label, episodes in rows.items():
         s = metrics.summarize(episodes)
+        lo, hi = s["success_interval"]
         lines.append(f"| {label} | " + " | ".join(cell(s, k, f) for k, _, f in COLUMNS)
-                     + f" | {s['success_rate']:.0%} ({len(episodes)} ep.) |")
+                     + f" | {s['success_rate']:.0%} [{lo:.0%}, {hi:.0%}] ({len(episodes)} ep.) "
+                     f"| {s['docked_any_step_rate']:.0%} |")
     return "\n".join(lines)
 
 
