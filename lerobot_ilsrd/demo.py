@@ -1,14 +1,22 @@
-"""`make demo`: the main job end to end on CPU, offline, with a small embedded default.
+"""`make demo`: the main job end to end on CPU, offline, from nothing, with a small embedded default.
 
-1. record MPC demonstrations with `ilsrd-record` (LeRobotDataset v3, 2 workers): episodes from
-   the paper's starts plus short coverage episodes;
-2. train `ilsrd` and `vanilla_bc` with `lerobot-train` side by side (configs/ilsrd_cpu.json,
-   vanilla_bc_cpu.json);
-3. evaluate the ilsrd checkpoint with `lerobot-eval --env.type=spacecraft_docking`;
-4. benchmark MPC, PID, Vanilla BC and IL-SRD on the paper protocol with `ilsrd-benchmark`;
-5. write ``<output-dir>/report.md`` with the table, the lerobot-eval result and the figures.
+1. record: MPC demonstrations with `ilsrd-record`: episodes from the paper's starts plus short
+   coverage episodes (LeRobotDataset v3);
+2. train: `ilsrd` (preset ``ilsrd_cpu``) and the Vanilla BC baseline (``vanilla_bc_cpu``) with
+   `lerobot-train` on those demonstrations;
+3. dagger: expert-in-the-loop rounds with `ilsrd-dagger` (scored on validation seeds);
+4. lerobot-eval: the final `ilsrd` checkpoint, `--env.type=spacecraft_docking` on test seeds,
+   success read at the final state (``--env.success_at_end=true``);
+5. benchmark: MPC, PID, Vanilla BC and IL-SRD with `ilsrd-benchmark` on the same test seeds;
+6. report: ``<output-dir>/report.md`` (stage wall times, docking rate per DAgger round, test
+   rates with both readings of "docked", the table in the paper's layout, the error figure).
 
-Every stage is skipped when its output already exists, so an interrupted demo resumes.
+Seeds (see `dataset_tools.seeds`): recording, coverage, DAgger rollouts, validation (DAgger's
+per-round score) and test (the reported numbers) ranges are disjoint. Every stage's output is
+progress-logged to the console and to ``<output-dir>/<stage>.log``. Interrupted, the demo
+resumes: finished stages (``stages.json``) are skipped, the recorder, DAgger and the benchmark
+resume from their own keys, an interrupted training or evaluation is run again. A rerun with
+other settings into the same output dir is refused.
 """
 
 from __future__ import annotations
@@ -16,111 +24,209 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
+from .dataset_tools import seeds
+from .dataset_tools.provenance import write_atomic
+from .envs.metrics import wilson_interval
 from .lerobot_cli import command, offline_env
+from .presets import preset_path
 
 REPO_ID = "local/spacecraft_docking_demo"
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+FINAL_CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
+STAGES_FILE = "stages.json"
+STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval", "benchmark")
 
 
-def _start(cmd: list, log: Path) -> tuple[subprocess.Popen, Path]:
-    """Start a CLI stage with its output in `log`."""
-    env = offline_env(HF_HUB_OFFLINE="1", OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
-    print(f"$ {' '.join(str(c) for c in cmd)}   (log: {log})", flush=True)
-    with open(log, "w") as f:
-        return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env), log
+def stream(cmd: list, log: Path) -> int:
+    """Run a stage's command with its output shown live and kept in `log`; returns its status."""
+    print(f"$ {' '.join(str(c) for c in cmd)}\n  (log: {log})", flush=True)
+    env = offline_env(OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+    with open(log, "wb") as f:
+        proc = subprocess.Popen([str(c) for c in cmd], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+        try:
+            while chunk := os.read(proc.stdout.fileno(), 4096):  # chunks, not lines: tqdm redraws with \r
+                f.write(chunk)
+                sys.stdout.buffer.write(chunk)
+                sys.stdout.flush()
+        except KeyboardInterrupt:
+            proc.wait()  # the stage got the same Ctrl-C and saves what it can
+            raise
+        return proc.wait()
 
 
-def _wait(*stages: tuple[subprocess.Popen, Path]) -> None:
-    """Wait for stages; on a failure show its log's tail and stop."""
-    for proc, log in stages:
-        if proc.wait():
-            sys.exit(f"demo: stage failed ({proc.returncode}); last lines of {log}:\n"
-                     + "\n".join(log.read_text().splitlines()[-30:]))
+class Stages:
+    """The demo's settings and each finished stage's wall time, in ``stages.json``."""
+
+    def __init__(self, out: Path, settings: dict):
+        self.path = out / STAGES_FILE
+        saved = json.loads(self.path.read_text()) if self.path.is_file() else {"settings": settings, "done": {}}
+        if saved["settings"] != settings:
+            differ = sorted(k for k in settings if saved["settings"].get(k) != settings[k])
+            sys.exit(f"demo: error: {out} holds a demo run with other " + ", ".join(
+                f"--{k.replace('_', '-')} ({saved['settings'].get(k)} there, {settings[k]} now)" for k in differ)
+                + "; use another --output-dir or remove it")
+        self.state = saved
+        self.out = out
+
+    def run(self, name: str, cmd: list, reset: Path | None = None) -> None:
+        """Run stage `name` unless it finished before; `reset` is an output a rerun must start without."""
+        number = f"[{STAGES.index(name) + 1}/{len(STAGES)}] {name}"
+        if name in self.state["done"]:
+            print(f"{number}: done in an earlier run ({self.state['done'][name] / 60:.1f} min), skipped", flush=True)
+            return
+        print(f"\n{number}", flush=True)
+        if reset is not None and reset.exists():
+            shutil.rmtree(reset)  # an interrupted lerobot-train or lerobot-eval cannot continue into its dir
+        t0 = time.perf_counter()
+        if status := stream(cmd, self.out / f"{name}.log"):
+            sys.exit(f"demo: stage {name} failed (status {status}); its output is above and in "
+                     f"{self.out / f'{name}.log'}. Rerun the same command to resume.")
+        self.state["done"][name] = time.perf_counter() - t0
+        write_atomic(self.path, json.dumps(self.state, indent=1))
+
+    @property
+    def times(self) -> dict[str, float]:
+        return dict(self.state["done"])
 
 
-def _run(cmd: list, log: Path) -> None:
-    _wait(_start(cmd, log))
+def train_command(preset: str, steps: int, dataset: Path, out: Path, args) -> list:
+    return command("lerobot-train", f"--config_path={preset_path(preset)}", f"--dataset.repo_id={REPO_ID}",
+                   f"--dataset.root={dataset}", f"--steps={steps}", f"--save_freq={steps}", f"--output_dir={out}",
+                   f"--seed={args.seed}", f"--num_workers={args.num_workers}", f"--job_name=demo_{preset}",
+                   *([f"--batch_size={args.batch_size}"] if args.batch_size else []))
 
 
-def start_training(name: str, config: Path, dataset: Path, out: Path, steps: int):
-    """Start `lerobot-train` unless its checkpoint exists; returns (checkpoint, stage or None)."""
-    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
-    if (checkpoint / "model.safetensors").is_file():
-        return checkpoint, None
-    stage = _start(command("lerobot-train", f"--config_path={config}", f"--dataset.repo_id={REPO_ID}",
-                           f"--dataset.root={dataset}", f"--steps={steps}", f"--save_freq={steps}",
-                           f"--output_dir={out}", f"--job_name=demo_{name}"), out.parent / f"train_{name}.log")
-    return checkpoint, stage
+def final_ilsrd(out: Path) -> Path:
+    """The last DAgger round's checkpoint."""
+    rounds = json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]
+    return Path([r for r in rounds if r["round"] > 0 and "checkpoint" in r][-1]["checkpoint"])
+
+
+def write_report(out: Path, args, stages: Stages) -> str:
+    dagger = json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]
+    ev = json.loads((out / "lerobot_eval" / "eval_info.json").read_text())["overall"]
+    n_eval = int(ev["n_episodes"])
+    k_eval = round(ev["pc_success"] / 100 * n_eval)
+    lo, hi = wilson_interval(k_eval, n_eval)
+    results = json.loads((out / "benchmark" / "results.json").read_text())
+    ilsrd = results["summaries"]["heldout"].get("IL-SRD", {})
+    times = stages.times
+    test = f"{args.test_seed}–{args.test_seed + args.test_episodes - 1}"
+    val = f"{seeds.first('validation')}–{seeds.first('validation') + args.validation_episodes - 1}"
+    lines = [
+        "# lerobot-ilsrd demo", "",
+        f"Generated {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC on {os.cpu_count()} CPU cores, training seed "
+        f"{args.seed}. Settings: `{json.dumps(stages.state['settings'])}`.", "",
+        "## Result", "",
+        f"- **lerobot-eval** (final `ilsrd`, test seeds {test}, docked judged at the final state of "
+        f"{args.episode_steps}-step episodes): **{k_eval}/{n_eval}** ({ev['pc_success']:.0f} %, 95 % Wilson interval "
+        f"{lo:.0%}–{hi:.0%}); mean sum of rewards {ev['avg_sum_reward']:.1f}. Videos: `lerobot_eval/videos/`.",
+    ]
+    if ilsrd:
+        blo, bhi = ilsrd["success_interval"]
+        lines.append(f"- **ilsrd-benchmark** (same seeds): docked at the end {ilsrd['success_rate']:.0%} "
+                     f"({blo:.0%}–{bhi:.0%}), docked at some step {ilsrd['docked_any_step_rate']:.0%}.")
+    lines += ["", "## Stage wall times", "", "| stage | wall time (min) |", "|---|---|"]
+    lines += [f"| {name} | {times[name] / 60:.1f} |" for name in STAGES if name in times]
+    lines += [f"| **total** | **{sum(times.values()) / 60:.1f}** |", "",
+              "Measured by the demo's own stage timer (stages run in earlier, interrupted invocations count with "
+              "the time of the run that finished them).", "",
+              f"## DAgger rounds (docked at the end, validation seeds {val})", "",
+              "| round | expert segments | docked | mean terminal position error (m) |", "|---|---|---|---|"]
+    lines += [f"| {r['round']} | {r.get('segments', '—')} | {r['success_rate']:.0%} | {r['ttp']:.3f} |"
+              for r in dagger if "success_rate" in r]
+    body = (out / "benchmark" / "report.md").read_text().replace("](fig_", "](benchmark/fig_")
+    lines += ["", "## Benchmark (test seeds)", "", body.split("\n", 1)[1].strip()]
+    text = "\n".join(lines) + "\n"
+    write_atomic(out / "report.md", text)
+    return text
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
+    p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
+    p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
+    p.add_argument("--expert", choices=("mpc", "pd"), default="mpc")
+    p.add_argument("--episodes", type=int, default=20, help="MPC demonstrations from the paper's starts")
+    p.add_argument("--coverage-episodes", type=int, default=300, help="short coverage episodes")
+    p.add_argument("--episode-steps", type=int, default=2500)
+    p.add_argument("--coverage-steps", type=int, default=300)
+    p.add_argument("--ilsrd-steps", type=int, default=3000)
+    p.add_argument("--bc-steps", type=int, default=1500)
+    p.add_argument("--batch-size", type=int, default=None, help="override the presets' batch size")
+    p.add_argument("--dagger-rounds", type=int, default=1)
+    p.add_argument("--dagger-rollouts", type=int, default=10)
+    p.add_argument("--label-every", type=int, default=25)
+    p.add_argument("--segment-steps", type=int, default=100)
+    p.add_argument("--dagger-train-steps", type=int, default=1500)
+    p.add_argument("--validation-episodes", type=int, default=20, help="DAgger's per-round score")
+    p.add_argument("--test-episodes", type=int, default=20)
+    p.add_argument("--test-seed", type=int, default=seeds.first("test"))
+    p.add_argument("--workers", type=int, default=2, help="expert processes (recording, DAgger labelling)")
+    p.add_argument("--num-workers", type=int, default=1, help="lerobot-train data-loading workers")
+    args = p.parse_args(argv)
+    for name in ("episode_steps", "coverage_steps", "ilsrd_steps", "bc_steps", "dagger_rounds", "dagger_rollouts",
+                 "label_every",
+                 "segment_steps", "dagger_train_steps", "validation_episodes", "test_episodes", "workers"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("seed", "episodes", "coverage_episodes", "num_workers"):
+        if getattr(args, name) < 0:
+            p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.batch_size is not None and args.batch_size < 1:
+        p.error(f"--batch-size must be >= 1, got {args.batch_size}")
+    try:
+        seeds.check("test", args.test_seed, args.test_episodes, "--test-seed")
+    except ValueError as e:
+        p.error(str(e))
+    args.output_dir = args.output_dir.resolve()
+    return args
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
-    p.add_argument("--episodes", type=int, default=16, help="MPC demonstrations to record")
-    p.add_argument("--coverage-episodes", type=int, default=100, help="short coverage episodes to record")
-    p.add_argument("--expert", choices=("mpc", "pd"), default="mpc")
-    p.add_argument("--ilsrd-steps", type=int, default=3000)
-    p.add_argument("--bc-steps", type=int, default=3000)
-    p.add_argument("--runs", type=int, default=1, help="paper protocol runs per start state (deterministic: 1)")
-    p.add_argument("--workers", type=int, default=2)
-    args = p.parse_args(argv)
-    if args.coverage_episodes < 0:
-        p.error(f"--coverage-episodes must be >= 0, got {args.coverage_episodes}")
-    for name in ("episodes", "ilsrd_steps", "bc_steps", "runs", "workers"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    out = args.output_dir.resolve()
+    args = parse_args(argv)
+    out = args.output_dir
     out.mkdir(parents=True, exist_ok=True)
-    timings = {}
-
-    t0 = time.perf_counter()
+    settings = {k: v for k, v in vars(args).items() if k != "output_dir"}
+    stages = Stages(out, settings)
     dataset = out / "dataset"
-    if not (dataset / "meta" / "ilsrd_episodes.jsonl").is_file() or \
-            len((dataset / "meta" / "ilsrd_episodes.jsonl").read_text().splitlines()) < \
-            args.episodes + args.coverage_episodes:
-        _run(command("ilsrd-record", "--repo-id", REPO_ID, "--root", dataset, "--num-episodes", args.episodes,
-                     "--coverage-episodes", args.coverage_episodes, "--workers", args.workers, "--expert", args.expert,
-                     *(["--resume"] if dataset.exists() else [])), out / "record.log")
-    timings["record"] = time.perf_counter() - t0
+    steps = args.episode_steps
 
-    t0 = time.perf_counter()  # the two trainings run side by side, one core each
-    ilsrd, ilsrd_stage = start_training("ilsrd", CONFIGS / "ilsrd_cpu.json", dataset, out / "train_ilsrd",
-                                        args.ilsrd_steps)
-    bc, bc_stage = start_training("vanilla_bc", CONFIGS / "vanilla_bc_cpu.json", dataset, out / "train_vanilla_bc",
-                                  args.bc_steps)
-    _wait(*[stage for stage in (ilsrd_stage, bc_stage) if stage is not None])
-    timings["train_ilsrd_and_vanilla_bc"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    eval_dir = out / "lerobot_eval"
-    if not (eval_dir / "eval_info.json").is_file():
-        _run(command("lerobot-eval", f"--policy.path={ilsrd}", "--env.type=spacecraft_docking",
-                     "--eval.n_episodes=2", "--eval.batch_size=2", "--policy.device=cpu", f"--output_dir={eval_dir}"),
-             out / "lerobot_eval.log")
-    timings["lerobot_eval"] = time.perf_counter() - t0
-    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
-
-    t0 = time.perf_counter()
-    bench = out / "benchmark"
-    _run(command("ilsrd-benchmark", "--controllers", "mpc,pid,bc,ilsrd", "--checkpoint", f"bc={bc}",
-                 "--checkpoint", f"ilsrd={ilsrd}", "--protocols", "paper", "--runs", args.runs, "--output-dir", bench),
-         out / "benchmark.log")
-    timings["benchmark"] = time.perf_counter() - t0
-
-    body = (bench / "report.md").read_text().replace("](fig_", "](benchmark/fig_")
-    header = (f"# lerobot-ilsrd demo\n\n{args.episodes} {args.expert.upper()} demonstrations "
-              f"from the paper's starts and {args.coverage_episodes} coverage episodes, ilsrd trained {args.ilsrd_steps} steps and vanilla_bc {args.bc_steps} steps "
-              f"with lerobot-train on CPU.\n\n"
-              f"lerobot-eval (ilsrd, {overall['n_episodes']} episodes): success {overall['pc_success']:.0f} %, "
-              f"mean sum of rewards {overall['avg_sum_reward']:.1f}; videos in `lerobot_eval/videos/`.\n\n"
-              "Stage wall times: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items()) + ".\n\n")
-    (out / "report.md").write_text(header + body.split("\n", 1)[1])
-    print((out / "report.md").read_text())
+    stages.run("record", command(
+        "ilsrd-record", "--repo-id", REPO_ID, "--root", dataset, "--num-episodes", args.episodes,
+        "--coverage-episodes", args.coverage_episodes, "--episode-steps", steps, "--coverage-steps",
+        args.coverage_steps, "--workers", args.workers, "--expert", args.expert,
+        *(["--resume"] if dataset.exists() else [])))
+    # Vanilla BC is the paper's plain baseline: it learns from the demonstrations only, so it
+    # trains before DAgger grows the dataset.
+    stages.run("train_ilsrd", train_command("ilsrd_cpu", args.ilsrd_steps, dataset, out / "train_ilsrd", args),
+               reset=out / "train_ilsrd")
+    stages.run("train_vanilla_bc", train_command("vanilla_bc_cpu", args.bc_steps, dataset, out / "train_vanilla_bc",
+                                                 args), reset=out / "train_vanilla_bc")
+    stages.run("dagger", command(
+        "ilsrd-dagger", "--dataset-root", dataset, "--repo-id", REPO_ID, "--policy-path",
+        out / "train_ilsrd" / FINAL_CHECKPOINT, "--output-dir", out / "dagger", "--rounds", args.dagger_rounds,
+        "--rollouts", args.dagger_rollouts, "--rollout-steps", steps, "--label-every", args.label_every,
+        "--segment-steps", args.segment_steps, "--train-steps", args.dagger_train_steps,
+        "--batch-size", args.batch_size or 64, "--eval-episodes", args.validation_episodes, "--eval-steps", steps,
+        "--workers", args.workers, "--num-workers", args.num_workers))
+    ilsrd, bc = final_ilsrd(out), out / "train_vanilla_bc" / FINAL_CHECKPOINT
+    stages.run("lerobot_eval", command(
+        "lerobot-eval", f"--policy.path={ilsrd}", "--env.type=spacecraft_docking", f"--env.episode_length={steps}",
+        "--env.success_at_end=true", f"--eval.n_episodes={args.test_episodes}",
+        f"--eval.batch_size={min(args.test_episodes, 10)}", f"--seed={args.test_seed}", "--policy.device=cpu",
+        f"--output_dir={out / 'lerobot_eval'}"), reset=out / "lerobot_eval")
+    stages.run("benchmark", command(
+        "ilsrd-benchmark", "--controllers", "mpc,pid,bc,ilsrd", "--checkpoint", f"bc={bc}", "--checkpoint",
+        f"ilsrd={ilsrd}", "--protocols", "heldout", "--episodes", args.test_episodes, "--seed", args.test_seed,
+        "--episode-steps", steps, "--output-dir", out / "benchmark"))
+    print("\n" + write_report(out, args, stages))
 
 
 if __name__ == "__main__":

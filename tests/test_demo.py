@@ -1,0 +1,38 @@
+"""The whole demo pipeline on tiny settings: record → lerobot-train ×2 → DAgger → lerobot-eval →
+benchmark → report, through the real CLIs; then it resumes without redoing a stage, and refuses
+other settings in the same output dir."""
+
+import json
+import subprocess
+import sys
+
+from conftest import ENV
+
+TINY = ["--expert", "pd", "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
+        "--coverage-steps", "10", "--ilsrd-steps", "2", "--bc-steps", "2", "--batch-size", "4", "--dagger-rounds", "1",
+        "--dagger-rollouts", "1", "--label-every", "15", "--segment-steps", "5", "--dagger-train-steps", "2",
+        "--validation-episodes", "1", "--test-episodes", "1", "--workers", "1", "--num-workers", "0"]
+
+
+def demo(out, *extra):
+    return subprocess.run([sys.executable, "-m", "lerobot_ilsrd.demo", "--output-dir", str(out), *TINY, *extra],
+                          env=ENV, capture_output=True, text=True, timeout=900)
+
+
+def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path):
+    out = tmp_path / "demo"
+    first = demo(out)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    stages = json.loads((out / "stages.json").read_text())["done"]
+    assert list(stages) == ["record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval", "benchmark"]
+    report = (out / "report.md").read_text()
+    assert "lerobot-eval" in report and "| **total** |" in report and "| IL-SRD |" in report and "| MPC |" in report
+    assert "docked at the end" in report and "300000–300000" in report
+    rounds = json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]
+    assert [r["round"] for r in rounds] == [0, 1] and (out / "benchmark" / "fig_heldout.png").is_file()
+    assert json.loads((out / "lerobot_eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+
+    again = demo(out)  # finished stages are skipped
+    assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 6
+    other = demo(out, "--seed", "7")
+    assert other.returncode != 0 and "--seed (1000 there, 7 now)" in other.stderr
