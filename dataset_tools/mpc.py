@@ -55,8 +55,15 @@ dock (steps 1003 / 1174 / 1462, min / median / max, of 2,500) and stay docked; `
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
 import time
+import warnings
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Sequence
 
 import casadi as ca
@@ -96,6 +103,9 @@ class MPCConfig:
        {"daqp": {"iter_limit": 500}} for DAQP.
     sqp_iterations: Gauss-Newton SQP iterations per step for the attitude (1 = real-time
        iteration).
+    compile_residual: evaluate the attitude residuals and their Jacobian from C code compiled
+       once per machine (`compiled`) instead of CasADi's SX virtual machine: the same numbers,
+       about 8× faster (1.3 → 0.17 ms here; the whole `act` 3.1 → ~1.9 ms).
     cold_start_iterations: iterations of the first solve after `reset()` (no plan to warm
        start from), stopped early once the step is below 1e-4 N·m: one Gauss-Newton step from
        zero torque is far from the optimum (from a tumbling start it gave [−3.5, 8, −6] N·m
@@ -122,6 +132,7 @@ class MPCConfig:
     att_solver_options: dict = field(default_factory=dict)
     sqp_iterations: int = 1
     cold_start_iterations: int = 30
+    compile_residual: bool = True
     max_speed: float = 1.0
     keep_out_margin: float = 0.1
     slack_weight: float = 1e6
@@ -345,6 +356,36 @@ class _TranslationQP:
         return self.plan.controls[0]
 
 
+CODEGEN_FLAGS = ("-O1", "-shared", "-fPIC")
+
+
+def compiled(f: ca.Function) -> ca.Function:
+    """`f` from a shared library compiled from CasADi's C code by the system compiler (``$CC``,
+    else ``cc``) and cached by a hash of the function under ``$LEROBOT_ILSRD_CACHE`` (default
+    ``~/.cache/lerobot_ilsrd``): built once per machine (≈25 s), loaded in milliseconds after.
+    Without a compiler, or if it fails, `f` itself with a warning."""
+    cache = Path(os.environ.get("LEROBOT_ILSRD_CACHE", Path.home() / ".cache" / "lerobot_ilsrd")) / "casadi"
+    key = hashlib.sha256((f.serialize() + " ".join(CODEGEN_FLAGS)).encode()).hexdigest()[:16]
+    lib = cache / f"{f.name()}_{key}.so"
+    if not lib.is_file():
+        compiler = shutil.which(os.environ.get("CC", "cc"))
+        try:
+            if compiler is None:
+                raise FileNotFoundError("no C compiler (cc) on PATH")
+            cache.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=cache) as tmp:
+                gen = ca.CodeGenerator(f"{f.name()}.c")
+                gen.add(f)
+                source = gen.generate(tmp + os.sep)
+                built = Path(tmp) / lib.name
+                subprocess.run([compiler, *CODEGEN_FLAGS, source, "-o", str(built)], check=True, capture_output=True)
+                os.replace(built, lib)  # atomic: processes compiling the same library at once are harmless
+        except (OSError, subprocess.CalledProcessError) as e:
+            warnings.warn(f"MPC: evaluating {f.name()} on CasADi's virtual machine ({e})", stacklevel=2)
+            return f
+    return ca.external(f.name(), str(lib))
+
+
 class _AttitudeSQP:
     """Single-shooting Gauss-Newton SQP over the body torques τ_0 … τ_{N_c−1} (N·m)."""
 
@@ -404,7 +445,8 @@ class _AttitudeSQP:
             raise ValueError(f"sqp_iterations and cold_start_iterations must be >= 1, got "
                              f"{cfg.sqp_iterations!r} and {cfg.cold_start_iterations!r}")
         # Residuals and their Jacobian (stored transposed: column-major), via zero-copy buffers.
-        self.residual = ca.Function("att_residual", [U, x0], [r, ca.densify(ca.jacobian(r, U))])
+        residual = ca.Function("att_residual", [U, x0], [r, ca.densify(ca.jacobian(r, U))])
+        self.residual = compiled(residual) if cfg.compile_residual else residual
         self._U, self._x0 = np.zeros(self.nU), np.zeros(7)
         self._r, self._Jt = np.zeros(n_r), np.zeros((self.nU, n_r))
         self._buf, self._eval = self.residual.buffer()

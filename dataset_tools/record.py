@@ -51,6 +51,9 @@ from ..envs.docking_env import TASK_DESCRIPTION
 from .provenance import CorruptFileError, read_jsonl, settings_digest
 
 FPS = 10
+# A part (the unit of loss on a kill) holds about this many frames: ~30 s of MPC recording
+# against ~2 s to merge it (merging costs per part, not per frame).
+PART_FRAMES = 10_000
 _LEROBOT_EMBED_IMAGES = None  # LeRobot's own, kept for datasets with image features
 EPISODES_FILE = "meta/ilsrd_episodes.jsonl"
 SETTINGS_FILE = "meta/ilsrd_recording.json"
@@ -454,7 +457,7 @@ def load_settings(root: Path) -> RecordingSettings:
 
 # --------------------------------------------------------------------------- orchestration
 def record(repo_id: str, root: Path, num_episodes: int, seed: int, settings: RecordingSettings,
-           workers: int = 1, resume: bool = False, coverage_episodes: int = 0) -> int:
+           workers: int = 1, resume: bool = False, coverage_episodes: int = 0, part_frames: int = PART_FRAMES) -> int:
     """Record until the episodes for seeds seed … seed+num_episodes−1 (the paper's starts) and
     `coverage_episodes` coverage episodes (seeds from `seed` too) all exist; returns the
     dataset's episode count."""
@@ -469,11 +472,12 @@ def record(repo_id: str, root: Path, num_episodes: int, seed: int, settings: Rec
         else:
             create_root(root, repo_id, settings)
         check(root, settings)
-        n = _run_jobs(repo_id, root, seed_jobs(seed, num_episodes), settings, workers)
+        # Episodes are grouped into parts of about `part_frames` frames: merging costs ~2 s a part.
+        n = _run_jobs(repo_id, root, seed_jobs(seed, num_episodes), settings, workers,
+                      group=max(1, part_frames // settings.episode_steps))
         if coverage_episodes:
-            # Short episodes are grouped: a part then holds about one full episode's frames.
             n = _run_jobs(repo_id, root, coverage_jobs(seed, coverage_episodes, settings), settings, workers,
-                          group=max(1, settings.episode_steps // settings.coverage_steps))
+                          group=max(1, part_frames // settings.coverage_steps))
     return n
 
 
@@ -614,6 +618,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="coverage starts: distance from the chief (m), log-uniform")
     p.add_argument("--max-initial-speed", type=float, default=1.0,
                    help="coverage starts: speed log-uniform in [1 mm/s, this) m/s")
+    p.add_argument("--part-frames", type=int, default=PART_FRAMES,
+                   help="episodes are recorded in parts of about this many frames: the unit lost on a kill and "
+                        "of merge cost (~2 s a part); 1 = one part per episode")
     p.add_argument("--resume", action="store_true", help="continue an existing root to --num-episodes")
     p.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
     args = p.parse_args(argv)
@@ -621,7 +628,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                  "max_initial_speed"):
         if not np.isfinite(getattr(args, name)).all():
             p.error(f"--{name.replace('_', '-')} must be finite, got {getattr(args, name)}")
-    for name in ("episode_steps", "workers", "coverage_steps"):
+    for name in ("episode_steps", "workers", "coverage_steps", "part_frames"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("seed", "obs_noise_std", "max_initial_rate", "max_initial_speed"):
@@ -673,7 +680,7 @@ def main(argv=None) -> None:
     args = parse_args(argv)
     try:
         n = record(args.repo_id, args.root, args.num_episodes, args.seed, args.settings, args.workers, args.resume,
-                   args.coverage_episodes)
+                   args.coverage_episodes, args.part_frames)
     except (OSError, ValueError, RuntimeError) as e:  # bad root, damaged file, locked root, worker crash
         sys.exit(f"ilsrd-record: error: {e}")
     except KeyboardInterrupt:

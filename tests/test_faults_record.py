@@ -23,7 +23,7 @@ SETTINGS = rec.RecordingSettings(expert="pd", episode_steps=STEPS)
 
 def cli(root, num_episodes, *extra):
     return [str(BIN / "ilsrd-record"), "--expert", "pd", "--episode-steps", str(STEPS), "--repo-id", REPO,
-            "--root", str(root), "--num-episodes", str(num_episodes), *extra]
+            "--root", str(root), "--num-episodes", str(num_episodes), "--part-frames", "1", *extra]
 
 
 def start(root, num_episodes, *extra):

@@ -213,3 +213,22 @@ def test_first_label_after_reset_is_a_converged_solve(env):
     for _ in range(60):  # the real-time iteration converges over steps at a fixed state
         a = warm.act(s)[3:]
     assert np.abs(a - reference).max() < 0.5
+
+
+def test_compiled_residual_gives_the_same_plan_as_the_virtual_machine(env, tmp_path, monkeypatch):
+    """The attitude residuals from compiled C code equal CasADi's own evaluation; the cached
+    library is reused; without a compiler the expert warns and falls back."""
+    monkeypatch.setenv("LEROBOT_ILSRD_CACHE", str(tmp_path))
+    obs, _ = env.reset(seed=2)
+    fast, slow = MPCExpert.from_env(env), MPCExpert.from_env(env, compile_residual=False)
+    assert list(tmp_path.glob("casadi/att_residual_*.so"))
+    for _ in range(20):
+        a = fast.act(obs["agent_pos"])
+        assert np.allclose(a, slow.act(obs["agent_pos"]), rtol=1e-9, atol=1e-12)
+        obs, *_ = env.step(a)
+    monkeypatch.setenv("LEROBOT_ILSRD_CACHE", str(tmp_path / "empty"))
+    monkeypatch.setenv("CC", "no-such-compiler")
+    with pytest.warns(UserWarning, match="virtual machine"):
+        fallback = MPCExpert.from_env(env)
+    cold = MPCExpert.from_env(env, compile_residual=False)
+    assert np.allclose(fallback.act(obs["agent_pos"]), cold.act(obs["agent_pos"]))

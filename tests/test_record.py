@@ -72,7 +72,7 @@ def test_resume_after_interrupt_no_duplicates_no_loss(tmp_path, monkeypatch):
 
     monkeypatch.setattr(rec, "record_part", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        rec.record(REPO, root, num_episodes=4, seed=0, settings=SETTINGS)
+        rec.record(REPO, root, num_episodes=4, seed=0, settings=SETTINGS, part_frames=1)  # a part per episode
     assert load(root).num_episodes == 2  # loadable, holding what finished
     monkeypatch.setattr(rec, "record_part", real)
     with pytest.raises(ValueError, match="different settings"):
@@ -97,7 +97,7 @@ def test_two_workers_equal_one_worker(tmp_path):
 def test_killed_recorder_resumes_from_its_parts(tmp_path):
     root = tmp_path / "ds"
     cmd = [sys.executable, "-m", "lerobot_ilsrd.dataset_tools.record", "--expert", "pd", "--root", str(root),
-           "--repo-id", REPO, "--num-episodes", "6", "--episode-steps", "300"]
+           "--repo-id", REPO, "--num-episodes", "6", "--episode-steps", "300", "--part-frames", "1"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while not rec.completed_parts(root) and time.time() < deadline and proc.poll() is None:
