@@ -88,6 +88,11 @@ class RecordingSettings:
     coverage_range: tuple[float, float] = (1.2, 125.0)
     max_initial_speed: float = 1.0
 
+    @property
+    def digest(self) -> str:
+        """What keys the parts recorded with these settings (`provenance.settings_digest`)."""
+        return settings_digest(asdict(self))
+
     def make_env(self):
         import gymnasium as gym
 
@@ -187,8 +192,8 @@ def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: P
     tmp = part_dir.with_name(part_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=FEATURES, root=tmp, use_videos=False)
-    digest = settings_digest(asdict(settings))
-    metas = [{**_record_episode(ds, env, expert, job, settings, position), "settings_digest": digest} for job in jobs]
+    metas = [{**_record_episode(ds, env, expert, job, settings, position), "settings_digest": settings.digest}
+             for job in jobs]
     ds.finalize()
     (tmp / EPISODES_FILE).write_text("".join(json.dumps(m) + "\n" for m in metas))
     os.replace(tmp, part_dir)
@@ -379,7 +384,7 @@ def check(root: Path, settings: RecordingSettings) -> None:
     """Before recording into `root`: check it (`check_dataset`) and its finished parts; a damaged
     part is discarded (its episodes are recorded again), one recorded with other settings refused."""
     check_dataset(root)
-    digest = settings_digest(asdict(settings))
+    digest = settings.digest
     for part in completed_parts(root).values():
         try:
             episodes = check_dataset(part)
