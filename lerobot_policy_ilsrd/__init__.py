@@ -1,3 +1,8 @@
-"""Entry module for LeRobot's plugin loader (distribution `lerobot_policy_ilsrd`)."""
+"""Entry module for LeRobot's plugin loader (distribution `lerobot_policy_ilsrd`): registers the
+env, env config and policies, and speeds up LeRobot's delta-timestamp queries for
+`lerobot-train` (see `lerobot_ilsrd.dataset_tools.column_cache`)."""
 
-import lerobot_ilsrd  # noqa: F401  (registers the env, env config and policies)
+import lerobot_ilsrd  # noqa: F401
+from lerobot_ilsrd.dataset_tools import column_cache
+
+column_cache.install()

@@ -1,0 +1,59 @@
+"""The column cache answers LeRobot's delta-timestamp queries exactly as LeRobot's own code does."""
+
+import subprocess
+import sys
+
+import numpy as np
+import torch
+
+from lerobot_ilsrd.dataset_tools import column_cache
+
+from conftest import ENV, REPO
+
+
+def _items(root, reader_class, patched: bool):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    saved = reader_class._query_hf_dataset
+    try:
+        if patched:
+            column_cache.install(reader_class)
+        ds = LeRobotDataset(REPO, root=root, delta_timestamps={"action": [0.2 * i for i in range(8)],
+                                                               "observation.state": [0.0, 0.5, 1.0]})
+        picks = np.random.default_rng(0).integers(0, len(ds), 40).tolist() + [0, len(ds) - 1]
+        return [ds[i] for i in picks]
+    finally:
+        reader_class._query_hf_dataset = saved
+
+
+def test_items_equal_lerobots_own(tiny_dataset):
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    plain, fast = _items(tiny_dataset, DatasetReader, False), _items(tiny_dataset, DatasetReader, True)
+    assert len(plain) == len(fast)
+    for a, b in zip(plain, fast):
+        assert a.keys() == b.keys()
+        for key in ("action", "observation.state", "action_is_pad", "observation.state_is_pad"):
+            assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
+    assert any(item["action_is_pad"].any() for item in fast)  # the episode-end padding is exercised
+
+
+def test_mismatch_falls_back_to_lerobot(tiny_dataset, monkeypatch):
+    """A cached column that disagrees with LeRobot's answer is dropped on its first query."""
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    real = column_cache._column
+    monkeypatch.setattr(column_cache, "_column", lambda reader, key: (
+        v + 1 if (v := real(reader, key)) is not column_cache._UNCACHED else v))
+    plain, fast = _items(tiny_dataset, DatasetReader, False), _items(tiny_dataset, DatasetReader, True)
+    for a, b in zip(plain, fast):
+        assert torch.equal(a["action"], b["action"])
+
+
+def test_installed_by_the_plugin_and_switchable():
+    code = ("import lerobot_policy_ilsrd; from lerobot.datasets.dataset_reader import DatasetReader; "
+            "print(getattr(DatasetReader._query_hf_dataset, 'ilsrd_column_cache', False))")
+    on = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, check=True)
+    off = subprocess.run([sys.executable, "-c", code], env={**ENV, "LEROBOT_ILSRD_COLUMN_CACHE": "0"},
+                         capture_output=True, text=True, check=True)
+    assert on.stdout.split()[-1] == "True" and off.stdout.split()[-1] == "False"
