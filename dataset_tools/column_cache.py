@@ -5,7 +5,9 @@ LeRobot 0.6's `DatasetReader._query_hf_dataset` fetches every chunk of future ac
 and converts each row to a tensor: 3.6 ms per sample on this project's datasets, so one
 data-loading worker builds a batch of 64 in ~0.3 s and `lerobot-train` waits on it (upstream:
 huggingface/lerobot#2549, #2895). `install()` replaces that method with one that reads each
-queried numeric column once into a tensor and indexes it (microseconds per sample).
+queried numeric column once into a tensor and indexes it (microseconds per sample). A reader
+pickled for a data-loading worker (`lerobot-train` spawns them) is rebuilt there through
+`_restore`, which installs the same replacement in the worker first; caches are not pickled.
 
 The replacement returns exactly what LeRobot's would: on a column's first query it computes
 both and keeps the cached column only if they are equal in dtype, shape and value; otherwise,
@@ -39,6 +41,19 @@ def _column(reader, key: str):
         if isinstance(values, np.ndarray) and values.dtype != object and values.nbytes <= MAX_COLUMN_BYTES:
             columns[key] = torch.from_numpy(np.ascontiguousarray(values))
     return columns[key]
+
+
+def _restore(reader_class, state: dict):
+    """Unpickle a reader (the default protocol's result) with the cache installed in this process."""
+    install(reader_class)
+    reader = reader_class.__new__(reader_class)
+    reader.__dict__.update(state)
+    return reader
+
+
+def _reduce(reader, protocol):
+    state = {k: v for k, v in reader.__dict__.items() if k not in ("_ilsrd_columns", "_ilsrd_verified")}
+    return _restore, (type(reader), state)
 
 
 def install(reader_class=None) -> None:
@@ -77,3 +92,4 @@ def install(reader_class=None) -> None:
     query.ilsrd_column_cache = True
     query.__doc__ = original.__doc__
     reader_class._query_hf_dataset = query
+    reader_class.__reduce_ex__ = _reduce

@@ -1,5 +1,6 @@
 """The column cache answers LeRobot's delta-timestamp queries exactly as LeRobot's own code does."""
 
+import json
 import subprocess
 import sys
 
@@ -14,7 +15,7 @@ from conftest import ENV, REPO
 def _items(root, reader_class, patched: bool):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    saved = reader_class._query_hf_dataset
+    saved = reader_class._query_hf_dataset, vars(reader_class).get("__reduce_ex__")
     try:
         if patched:
             column_cache.install(reader_class)
@@ -23,7 +24,15 @@ def _items(root, reader_class, patched: bool):
         picks = np.random.default_rng(0).integers(0, len(ds), 40).tolist() + [0, len(ds) - 1]
         return [ds[i] for i in picks]
     finally:
-        reader_class._query_hf_dataset = saved
+        _uninstall(reader_class, saved)
+
+
+def _uninstall(reader_class, saved):
+    reader_class._query_hf_dataset = saved[0]
+    if saved[1] is None:
+        vars(reader_class).get("__reduce_ex__") and delattr(reader_class, "__reduce_ex__")
+    else:
+        reader_class.__reduce_ex__ = saved[1]
 
 
 def test_items_equal_lerobots_own(tiny_dataset):
@@ -57,3 +66,28 @@ def test_installed_by_the_plugin_and_switchable():
     off = subprocess.run([sys.executable, "-c", code], env={**ENV, "LEROBOT_ILSRD_COLUMN_CACHE": "0"},
                          capture_output=True, text=True, check=True)
     assert on.stdout.split()[-1] == "True" and off.stdout.split()[-1] == "False"
+
+
+def test_spawned_worker_gets_the_cache(tiny_dataset, tmp_path):
+    """lerobot-train's data-loading workers are spawned: unpickling the dataset there (a fresh
+    interpreter that never imported the plugin) installs the cache before the reader exists."""
+    import pickle
+
+    from lerobot.datasets.dataset_reader import DatasetReader
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    saved = DatasetReader._query_hf_dataset, vars(DatasetReader).get("__reduce_ex__")
+    try:
+        column_cache.install(DatasetReader)
+        ds = LeRobotDataset(REPO, root=tiny_dataset, delta_timestamps={"action": [0.0, 0.2, 0.4]})
+        expected = ds[3]["action"]
+        (tmp_path / "ds.pkl").write_bytes(pickle.dumps(ds))
+    finally:
+        _uninstall(DatasetReader, saved)
+    code = ("import pickle, sys, torch; ds = pickle.loads(open(sys.argv[1], 'rb').read()); "
+            "from lerobot.datasets.dataset_reader import DatasetReader; "
+            "print(getattr(DatasetReader._query_hf_dataset, 'ilsrd_column_cache', False), ds[3]['action'].tolist())")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "ds.pkl")], env=ENV, capture_output=True,
+                         text=True, check=True).stdout.strip().splitlines()[-1]
+    flag, values = out.split(" ", 1)
+    assert flag == "True" and torch.allclose(torch.tensor(json.loads(values)), expected)
