@@ -70,6 +70,7 @@ import casadi as ca
 import numpy as np
 
 from ..envs import dynamics
+from ..envs.task import TASK
 
 _QUIET_QP = {
     "qrqp": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
@@ -508,7 +509,7 @@ class MPCExpert:
     """
 
     def __init__(self, params: dynamics.PlantParams, dt: float, action_low, action_high,
-                 target_position, target_quaternion=(1.0, 0.0, 0.0, 0.0), keep_out_radius: float = 1.0,
+                 target_position, target_quaternion=TASK.target_quaternion, keep_out_radius: float = TASK.keep_out_radius,
                  **options):
         unknown = set(options) - {f.name for f in fields(MPCConfig)}
         if unknown:

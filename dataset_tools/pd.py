@@ -40,7 +40,7 @@ class PDController:
                  clearance: float = 3.0, omega_n: float = 0.4, zeta: float = 1.0):
         self.params = params
         self.target_position = np.asarray(target_position, dtype=float)
-        self.target_conj = np.asarray(dyn.quat_conj(tuple(target_quaternion)))
+        self.target_quaternion = tuple(float(v) for v in target_quaternion)
         self.low, self.high = np.asarray(action_low, dtype=float), np.asarray(action_high, dtype=float)
         self.k_r, self.k_v, self.v_max, self.clearance = k_r, k_v, max_approach_speed, clearance
         J = np.asarray(params.inertia)
@@ -63,9 +63,7 @@ class PDController:
         if speed > self.v_max:
             v_cmd *= self.v_max / speed
         thrust = self.k_v * (v_cmd - s[3:6]) - np.asarray(dyn.cw_free_acceleration(s, self.params.n))
-        qe = np.asarray(dyn.quat_mul(self.target_conj, s[6:10]))
-        if qe[0] < 0:
-            qe = -qe
+        qe = np.asarray(dyn.attitude_error(s[6:10], self.target_quaternion))
         w = s[10:13]
         torque = -self.kp @ qe[1:] - self.kd @ w + np.asarray(dyn.gyroscopic_torque(w, self.params.inertia))
         return np.clip(np.concatenate([thrust, torque]), self.low, self.high)

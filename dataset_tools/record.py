@@ -48,6 +48,7 @@ from ..envs import dynamics as dyn
 from . import seeds
 from ..envs import metrics
 from ..envs.docking_env import TASK_DESCRIPTION
+from ..envs.task import EPISODE_STEPS, GYM_ID, TASK
 from .provenance import CorruptFileError, read_jsonl, settings_digest
 
 FPS = 10
@@ -77,11 +78,11 @@ class RecordingSettings:
     """What determines an episode besides its seed (must match when resuming)."""
 
     expert: str = "mpc"
-    episode_steps: int = 2500
+    episode_steps: int = EPISODE_STEPS
     obs_noise_std: float = 0.0
     action_noise_std: tuple[float, float] = (0.0, 0.0)  # executed-action noise: N/kg, N·m
-    separation_range: tuple[float, float] = (75.0, 125.0)
-    max_initial_rate: float = 1.0
+    separation_range: tuple[float, float] = TASK.separation_range
+    max_initial_rate: float = TASK.max_initial_rate
     env_kwargs: dict = field(default_factory=dict)
     # Coverage episodes (see `coverage_start`): their length, range (m from the chief) and top speed (m/s).
     coverage_steps: int = 300
@@ -96,7 +97,7 @@ class RecordingSettings:
     def make_env(self):
         import gymnasium as gym
 
-        return gym.make("SpacecraftDocking-v0", max_episode_steps=self.episode_steps,
+        return gym.make(GYM_ID, max_episode_steps=self.episode_steps,
                         obs_noise_std=self.obs_noise_std, separation_range=self.separation_range,
                         max_initial_rate=self.max_initial_rate, **self.env_kwargs)
 
@@ -603,7 +604,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--root", type=Path, default=None, help="dataset directory (default: LeRobot's hub cache "
                    "dir for the repo id, $HF_LEROBOT_HOME/<repo-id>)")
     p.add_argument("--num-episodes", type=int, default=50)
-    p.add_argument("--episode-steps", type=int, default=2500)
+    p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed+i (coverage episode i: "
                    "1,000,000+seed+i; see lerobot_ilsrd.dataset_tools.seeds)")
     p.add_argument("--workers", type=int, default=1)
@@ -611,9 +612,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--obs-noise-std", type=float, default=0.0, help="sensor noise std on every state component")
     p.add_argument("--action-noise-std", type=float, nargs=2, default=(0.0, 0.0), metavar=("THRUST", "TORQUE"),
                    help="Gaussian noise on the EXECUTED action (N/kg, N·m); the clean expert action is recorded")
-    p.add_argument("--separation-range", type=float, nargs=2, default=(75.0, 125.0), metavar=("LO", "HI"),
+    p.add_argument("--separation-range", type=float, nargs=2, default=TASK.separation_range, metavar=("LO", "HI"),
                    help="start separation range (m); e.g. 2 125 covers transients at every range")
-    p.add_argument("--max-initial-rate", type=float, default=1.0,
+    p.add_argument("--max-initial-rate", type=float, default=TASK.max_initial_rate,
                    help="ω₀ uniform in [0, this)³ rad/s (coverage starts: in [−this, this)³)")
     p.add_argument("--coverage-episodes", type=int, default=0,
                    help="also record this many short episodes from states spread over everything a learner "

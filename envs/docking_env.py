@@ -12,6 +12,7 @@ from gymnasium import spaces
 from . import checks
 from . import dynamics as dyn
 from .orbits import sample_translation
+from .task import GYM_ID, TASK, TaskDefinition
 
 STATUSES = ("running", "docked", "crashed", "diverged", "timeout")
 TASK_DESCRIPTION = "Dock the deputy spacecraft with the chief's docking port."
@@ -86,34 +87,34 @@ class SpacecraftDockingEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     # Read by lerobot-eval (through vector envs' `call`) and written into recorded datasets.
-    task = "SpacecraftDocking-v0"
+    task = GYM_ID
     task_description = TASK_DESCRIPTION
 
     def __init__(
         self,
         render_mode: str | None = None,
-        dt: float = 0.1,
-        max_thrust: float | list[float] = 0.2,
-        max_torque: float | list[float] = 8.0,
-        mass: float = 100.0,
-        box_size: tuple[float, float, float] = (2.52, 1.26, 1.26),
+        dt: float = TASK.dt,
+        max_thrust: float | list[float] = TASK.max_thrust,
+        max_torque: float | list[float] = TASK.max_torque,
+        mass: float = TASK.mass,
+        box_size: tuple[float, float, float] = TASK.box_size,
         inertia: list | None = None,
-        orbit_radius: float = 7.5e6,
-        inclination_deg: float = 45.0,
-        separation_range: tuple[float, float] = (75.0, 125.0),
-        max_initial_rate: float = 1.0,
-        target_position: tuple[float, float, float] = (0.5, 1.26, 0.5),
-        target_quaternion: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
-        position_tol: float = 0.05,
-        velocity_tol: float = 0.01,
-        attitude_tol: float = 0.01,
-        rate_tol: float = 0.01,
-        max_distance: float = 200.0,
-        max_speed: float = 9.0,
-        max_rate: float = 20.0,
-        keep_out_radius: float = 1.0,
-        safe_speed: float = 0.2,
-        safe_speed_slope: float = 2.0,
+        orbit_radius: float = TASK.orbit_radius,
+        inclination_deg: float = TASK.inclination_deg,
+        separation_range: tuple[float, float] = TASK.separation_range,
+        max_initial_rate: float = TASK.max_initial_rate,
+        target_position: tuple[float, float, float] = TASK.target_position,
+        target_quaternion: tuple[float, float, float, float] = TASK.target_quaternion,
+        position_tol: float = TASK.position_tol,
+        velocity_tol: float = TASK.velocity_tol,
+        attitude_tol: float = TASK.attitude_tol,
+        rate_tol: float = TASK.rate_tol,
+        max_distance: float = TASK.max_distance,
+        max_speed: float = TASK.max_speed,
+        max_rate: float = TASK.max_rate,
+        keep_out_radius: float = TASK.keep_out_radius,
+        safe_speed: float = TASK.safe_speed,
+        safe_speed_slope: float = TASK.safe_speed_slope,
         terminate_on_unsafe_speed: bool = False,
         terminate_on_dock: bool = False,
         success_at_end: bool = False,
@@ -127,13 +128,14 @@ class SpacecraftDockingEnv(gym.Env):
             checks.choice("render_mode", render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
         self.render_size = checks.integer("render_size (pixels)", render_size, minimum=64)
-        self.dt = checks.positive("dt", dt)
-        self.max_thrust = checks.numbers("max_thrust", max_thrust, 3, minimum=0, strict=True, broadcast=True)
-        self.max_torque = checks.numbers("max_torque", max_torque, 3, minimum=0, strict=True, broadcast=True)
-        self.mass = checks.positive("mass", mass)
-        J = dyn.box_inertia(self.mass, checks.numbers("box_size", box_size, 3, minimum=0, strict=True)) \
-            if inertia is None else np.asarray(inertia, dtype=float)
-        n = dyn.mean_motion(checks.positive("orbit_radius", orbit_radius))
+        kwargs = locals()  # the task's numbers are validated once, by the task definition
+        task = TaskDefinition(**{name: kwargs[name] for name in TaskDefinition.field_names()})
+        self.definition = task  # the validated task numbers (`task` is the gym id LeRobot reads)
+        self.dt = task.dt
+        self.max_thrust, self.max_torque = np.array(task.max_thrust), np.array(task.max_torque)
+        self.mass = task.mass
+        J = dyn.box_inertia(task.mass, task.box_size) if inertia is None else np.asarray(inertia, dtype=float)
+        n = dyn.mean_motion(task.orbit_radius)
         self.nominal_params = dyn.PlantParams.create(n, J)
         inertia_scale = np.sqrt(checks.numbers("inertia_factor", inertia_factor, 3, minimum=0, strict=True,
                                                broadcast=True))
@@ -144,32 +146,16 @@ class SpacecraftDockingEnv(gym.Env):
         self.true_params = dyn.PlantParams.create(n, true_J, gain)
         self._plant = dyn.Plant(self.true_params, self.dt)
 
-        self.orbit_radius = float(orbit_radius)
-        self.inclination = math.radians(checks.number("inclination_deg", inclination_deg, minimum=-180, maximum=180))
-        self.target_position = checks.numbers("target_position", target_position, 3)
-        qt = checks.unit_quaternion("target_quaternion", target_quaternion)
-        self.target_quaternion = qt
-        self.tolerances = tuple(checks.positive(k, v) for k, v in (
-            ("position_tol", position_tol), ("velocity_tol", velocity_tol),
-            ("attitude_tol", attitude_tol), ("rate_tol", rate_tol)))
-        self.max_distance = checks.positive("max_distance", max_distance)
-        self.max_speed = checks.positive("max_speed", max_speed)
-        self.max_rate = checks.positive("max_rate", max_rate)
-        self.keep_out_radius = checks.number("keep_out_radius", keep_out_radius, minimum=0)
-        if not self.keep_out_radius < np.linalg.norm(self.target_position):
-            raise ValueError(
-                f"keep_out_radius must be in [0, |target_position|), got {keep_out_radius!r}")
-        lo, hi = checks.numbers("separation_range", separation_range, 2)
-        if not self.keep_out_radius < lo <= hi < self.max_distance:
-            raise ValueError(f"separation_range must satisfy keep_out_radius ({self.keep_out_radius:g}) < low <= "
-                             f"high < max_distance ({self.max_distance:g}), got {separation_range!r}")
-        self.separation_range = (float(lo), float(hi))
-        self.max_initial_rate = checks.number("max_initial_rate", max_initial_rate, minimum=0)
-        if not self.max_initial_rate * math.sqrt(3) < self.max_rate:
-            raise ValueError(f"max_initial_rate must keep |ω₀| below max_rate ({self.max_rate:g} rad/s), "
-                             f"got {max_initial_rate!r}")
-        self.safe_speed = checks.number("safe_speed", safe_speed, minimum=0)
-        self.safe_speed_slope = checks.number("safe_speed_slope", safe_speed_slope, minimum=0)
+        self.orbit_radius = task.orbit_radius
+        self.inclination = math.radians(task.inclination_deg)
+        self.target_position = np.array(task.target_position)
+        self.target_quaternion = qt = np.array(task.target_quaternion)
+        self.tolerances = task.tolerances
+        self.max_distance, self.max_speed, self.max_rate = task.max_distance, task.max_speed, task.max_rate
+        self.keep_out_radius = task.keep_out_radius
+        self.separation_range = task.separation_range
+        self.max_initial_rate = task.max_initial_rate
+        self.safe_speed, self.safe_speed_slope = task.safe_speed, task.safe_speed_slope
         self.terminate_on_unsafe_speed = checks.boolean("terminate_on_unsafe_speed", terminate_on_unsafe_speed)
         self.terminate_on_dock = checks.boolean("terminate_on_dock", terminate_on_dock)
         self.success_at_end = checks.boolean("success_at_end", success_at_end)

@@ -103,6 +103,14 @@ def quat_conj(q):
     return (w, -x, -y, -z)
 
 
+def attitude_error(q, q_target):
+    """q_e = q̂⁻¹ ⊗ q in the hemisphere q_e,w ≥ 0 (q and −q are one attitude): the rotation from
+    the target attitude to q, as 4 components of whatever q's are (floats, NumPy or torch)."""
+    qe = quat_mul(quat_conj(q_target), q)
+    sign = 1 - 2 * (qe[0] < 0)
+    return tuple(sign * c for c in qe)
+
+
 def quat_rotate(q, v):
     """Rotate vector v by unit quaternion q: returns R(q) v (body → LVLH for the state's q)."""
     w, x, y, z = q

@@ -9,9 +9,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .checks import ConfigFieldError
-
-GYM_ID = "SpacecraftDocking-v0"
-EPISODE_STEPS = 2500
+from .task import EPISODE_STEPS, GYM_ID
 
 
 @EnvConfig.register_subclass("spacecraft_docking")

@@ -18,6 +18,7 @@ import numpy as np
 
 import lerobot_ilsrd  # noqa: F401
 from lerobot_ilsrd.envs import dynamics as dyn
+from lerobot_ilsrd.envs.task import EPISODE_STEPS, GYM_ID
 
 
 def _rate(fn, n: int) -> float:
@@ -47,12 +48,12 @@ def _env_steps_per_second(env: gym.Env, action: np.ndarray, n: int = 20_000) -> 
 
 def bench_env() -> dict[str, tuple[float, str]]:
     action = np.array([0.05, -0.05, 0.02, 1.0, -1.0, 0.5], dtype=np.float32)
-    env = gym.make("SpacecraftDocking-v0")
+    env = gym.make(GYM_ID)
     out = {
         "env_step_throughput": (_env_steps_per_second(env.unwrapped, action), "steps/s"),
         "env_step_throughput_registered_wrappers": (_env_steps_per_second(env, action), "steps/s"),
     }
-    out["episode_2500_steps_time"] = (2500 / out["env_step_throughput_registered_wrappers"][0], "s")
+    out[f"episode_{EPISODE_STEPS}_steps_time"] = (EPISODE_STEPS / out["env_step_throughput_registered_wrappers"][0], "s")
     plant = env.unwrapped._plant
     s, a = env.unwrapped.state, action.astype(float)
     out["physics_rk4_step_throughput"] = (_rate(lambda: plant.step(s, a), 20_000), "steps/s")
@@ -138,7 +139,7 @@ def bench_mpc(episodes: int = 20) -> dict[str, tuple[float, str]]:
     from lerobot_ilsrd.envs import metrics
     from lerobot_ilsrd.envs.rollout import rollout
 
-    env = gym.make("SpacecraftDocking-v0")
+    env = gym.make(GYM_ID)
     expert = MPCExpert.from_env(env)
     task = metrics.DockingTask.from_env(env)
     times, results, failures = [], [], 0

@@ -12,6 +12,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from .envs import checks
 from .envs.checks import ConfigFieldError
 from .envs.dynamics import ACTION_DIM, STATE_DIM
+from .envs.task import TASK
 
 DECODER_TARGETS = ("anchored", "zero", "learnable")
 PREDICTIONS = ("action", "state")
@@ -119,9 +120,9 @@ class ILSRDConfig(PreTrainedConfig):
     # State embedding ψ_s (see modeling_ilsrd.StateEncoder) and the docking target it refers to.
     multiscale_features: bool = True
     feature_scale_factors: list[float] = field(default_factory=lambda: [1.0, 10.0, 100.0, 1000.0])
-    target_position: list[float] = field(default_factory=lambda: [0.5, 1.26, 0.5])
-    target_quaternion: list[float] = field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])
-    tolerances: list[float] = field(default_factory=lambda: [0.05, 0.01, 0.01, 0.01])  # m, m/s, rad, rad/s
+    target_position: list[float] = field(default_factory=lambda: list(TASK.target_position))
+    target_quaternion: list[float] = field(default_factory=lambda: list(TASK.target_quaternion))
+    tolerances: list[float] = field(default_factory=lambda: list(TASK.tolerances))  # m, m/s, rad, rad/s
 
     # Transformer (field names shared with LeRobot ACT's layers, which are reused as they are).
     dim_model: int = 64
@@ -149,11 +150,11 @@ class ILSRDConfig(PreTrainedConfig):
     kl_weight: float = 10.0
 
     # Nominal plant.
-    action_low: list[float] = field(default_factory=lambda: [-0.2, -0.2, -0.2, -8.0, -8.0, -8.0])
-    action_high: list[float] = field(default_factory=lambda: [0.2, 0.2, 0.2, 8.0, 8.0, 8.0])
-    orbit_radius: float = 7.5e6
-    inertia: list[float] = field(default_factory=lambda: [26.46, 66.15, 66.15])
-    dt: float = 0.1
+    action_low: list[float] = field(default_factory=lambda: list(TASK.action_low))
+    action_high: list[float] = field(default_factory=lambda: list(TASK.action_high))
+    orbit_radius: float = TASK.orbit_radius
+    inertia: list[float] = field(default_factory=lambda: list(TASK.inertia))
+    dt: float = TASK.dt
 
     # Optimiser preset.
     optimizer_lr: float = 1e-3

@@ -10,6 +10,7 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from .configuration_ilsrd import ACTION_LOSSES, ILSRDConfig, validate_plant_fields, validate_state_action_features
 from .envs import checks
 from .envs.checks import ConfigFieldError
+from .envs.task import TASK
 
 ACTIVATIONS = ("relu", "gelu")
 
@@ -38,8 +39,8 @@ class VanillaBCConfig(PreTrainedConfig):
     dropout: float = 0.0
     action_loss: str = "l1"
 
-    action_low: list[float] = field(default_factory=lambda: [-0.2, -0.2, -0.2, -8.0, -8.0, -8.0])
-    action_high: list[float] = field(default_factory=lambda: [0.2, 0.2, 0.2, 8.0, 8.0, 8.0])
+    action_low: list[float] = field(default_factory=lambda: list(TASK.action_low))
+    action_high: list[float] = field(default_factory=lambda: list(TASK.action_high))
 
     optimizer_lr: float = 3e-4
     optimizer_weight_decay: float = 5e-5

@@ -28,6 +28,7 @@ import numpy as np
 
 from .dataset_tools import seeds as seed_ranges
 from .dataset_tools.provenance import checkpoint_digest, settings_digest, write_atomic
+from .envs.task import EPISODE_STEPS, GYM_ID
 from .lerobot_cli import command, offline_env
 
 STATE_FILE = "dagger.json"
@@ -76,7 +77,7 @@ def docking_rate(checkpoint: Path, seeds: list[int], steps: int) -> dict:
     from .envs.rollout import rollout_batch
     from .policy_controller import PolicyController
 
-    envs = [gym.make("SpacecraftDocking-v0", max_episode_steps=steps) for _ in seeds]
+    envs = [gym.make(GYM_ID, max_episode_steps=steps) for _ in seeds]
     task = metrics.DockingTask.from_env(envs[0])
     trajs = rollout_batch(envs, PolicyController(checkpoint), [{"seed": s} for s in seeds])
     results = [metrics.episode_metrics(t.states, t.actions, task) for t in trajs]
@@ -199,7 +200,7 @@ def main(argv=None) -> None:
     p.add_argument("--output-dir", type=Path, default=Path("outputs/dagger"))
     p.add_argument("--rounds", type=int, default=1)
     p.add_argument("--rollouts", type=int, default=20, help="policy rollouts per round (stepped together)")
-    p.add_argument("--rollout-steps", type=int, default=2500)
+    p.add_argument("--rollout-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--label-every", type=int, default=20)
     p.add_argument("--segment-steps", type=int, default=100)
     p.add_argument("--train-steps", type=int, default=4000)
@@ -207,7 +208,7 @@ def main(argv=None) -> None:
     p.add_argument("--eval-episodes", type=int, default=0, help="held-out episodes scored after each round")
     p.add_argument("--eval-seed", type=int, default=seed_ranges.first("validation"),
                    help="first validation seed of the per-round score (the validation range)")
-    p.add_argument("--eval-steps", type=int, default=2500)
+    p.add_argument("--eval-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--seed", type=int, default=seed_ranges.first("dagger"),
                    help="first rollout seed (the dagger range, disjoint from every other role's)")
     p.add_argument("--workers", type=int, default=1, help="expert labelling processes")

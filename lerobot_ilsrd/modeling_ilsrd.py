@@ -42,14 +42,15 @@ class StateEncoder(nn.Module):
         tol = torch.tensor([pos] * 3 + [vel] * 3 + [att / 2] * 3 + [rate] * 3)  # |q_vec| ≈ angle / 2
         self.register_buffer("scales", torch.cat([c * tol for c in config.feature_scale_factors]))
         self.register_buffer("target_position", torch.tensor(config.target_position))
+        # q̂⁻¹, under the buffer name saved checkpoints carry.
         self.register_buffer("target_conj", torch.tensor(dyn.quat_conj(config.target_quaternion)))
         extra = len(self.scales) if self.multiscale else 0
         self.proj = nn.Linear(dyn.STATE_DIM + extra, config.dim_model)
 
     def error(self, state: Tensor) -> Tensor:
         """Physical error to the target (…, 12), sign-invariant in q."""
-        qe = torch.stack(dyn.quat_mul(self.target_conj.unbind(-1), state[..., 6:10].unbind(-1)), dim=-1)
-        qe = qe * torch.where(qe[..., :1] < 0, -1.0, 1.0)
+        target = dyn.quat_conj(self.target_conj.unbind(-1))
+        qe = torch.stack(dyn.attitude_error(state[..., 6:10].unbind(-1), target), dim=-1)
         return torch.cat([state[..., :3] - self.target_position, state[..., 3:6], qe[..., 1:], state[..., 10:13]], -1)
 
     def forward(self, state: Tensor, state_phys: Tensor) -> Tensor:

@@ -17,6 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ..envs.task import EPISODE_STEPS
 from ..dataset_tools.provenance import dataset_digest, write_atomic
 from ..lerobot_cli import command, offline_env
 from ..presets import preset_path
@@ -86,7 +87,7 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=None, help="override the config's training steps")
     p.add_argument("--runs", type=int, default=1, help="paper protocol runs per start state")
     p.add_argument("--initial-states", type=int, default=5)
-    p.add_argument("--episode-steps", type=int, default=2500)
+    p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--device", default="cpu")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/ablation"))
     args = p.parse_args(argv)

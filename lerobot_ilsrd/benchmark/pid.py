@@ -119,7 +119,7 @@ class PIDController:
         if not np.allclose(low, -high):
             raise ValueError(f"action limits must be symmetric, got {low.tolist()} and {high.tolist()}")
         self.params, self.dt, self.blend = params, float(dt), float(blend)
-        self.target_conj = np.asarray(dyn.quat_conj(tuple(target_quaternion)))
+        self.target_quaternion = tuple(float(v) for v in target_quaternion)
         self.J = np.asarray(params.inertia)
         self.c_ad = float(c_ad)
         self.target_position, self.clearance = np.asarray(target_position, dtype=float), float(clearance)
@@ -165,9 +165,7 @@ class PIDController:
         cw = np.asarray(dyn.cw_free_acceleration(s, self.params.n))
         thrust = self.velocity.update(v_cmd - v_hat, feedforward=-cw)
 
-        qe = np.asarray(dyn.quat_mul(self.target_conj, s[6:10]))
-        if qe[0] < 0:
-            qe = -qe
+        qe = np.asarray(dyn.attitude_error(s[6:10], self.target_quaternion))
         w_cmd = self.attitude.update(-2.0 * qe[1:])
         w = s[10:13]
         model = np.asarray(dyn.gyroscopic_torque(w, self.params.inertia)) - self.c_ad * self.J @ w_hat

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 
 from ..dataset_tools import seeds
+from ..envs.task import GYM_ID
 
 PAPER_SEEDS = (20251, 20252, 20253, 20254, 20255)
 HELDOUT_SEED = seeds.first("test")  # reported numbers; choices use the validation range
@@ -47,12 +48,12 @@ class Protocol:
     env_kwargs: dict = field(default_factory=dict)
 
     def make_env(self, episode_steps: int) -> gym.Env:
-        return gym.make("SpacecraftDocking-v0", max_episode_steps=episode_steps, **self.env_kwargs)
+        return gym.make(GYM_ID, max_episode_steps=episode_steps, **self.env_kwargs)
 
 
 def paper_starts(count: int = 5) -> list[tuple[float, ...]]:
     """The fixed start states of the paper protocol (from the env's own distribution)."""
-    env = gym.make("SpacecraftDocking-v0")
+    env = gym.make(GYM_ID)
     out = []
     for seed in PAPER_SEEDS[:count]:
         env.reset(seed=seed)

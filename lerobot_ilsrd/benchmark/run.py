@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..envs.task import EPISODE_STEPS
 from ..dataset_tools.provenance import (CorruptFileError, append_jsonl, checkpoint_digest, read_jsonl, settings_digest,
                                        write_atomic)
 from ..dataset_tools import seeds
@@ -135,7 +136,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="disturbed: multiple of the default sensor noise (protocols.SENSOR_NOISE_STD)")
     p.add_argument("--mass-factor", type=float, default=1.2, help="mismatch: true mass / nominal")
     p.add_argument("--inertia-factor", type=float, default=1.2, help="mismatch: true inertia / nominal")
-    p.add_argument("--episode-steps", type=int, default=2500)
+    p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--batch-size", type=int, default=25, help="envs stepped together for learned policies")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/benchmark"))
     args = p.parse_args(argv)

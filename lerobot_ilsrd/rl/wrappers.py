@@ -27,7 +27,7 @@ from gymnasium.wrappers import (FlattenObservation, RecordEpisodeStatistics, Res
                                 TransformObservation, TransformReward)
 
 from ..envs.dynamics import STATE_DIM
-from ..envs.lerobot_env import GYM_ID
+from ..envs.task import GYM_ID
 OBS_SCALE = np.array([0.01] * 3 + [1.0] * 10, dtype=np.float32)
 """Per-component observation scale: positions ×0.01 (≈ 1 at the start), the rest ×1."""
 REWARD_SCALE = 0.01
