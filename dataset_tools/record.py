@@ -64,6 +64,8 @@ SETTINGS_FILE = "meta/ilsrd_recording.json"
 FAULT_ENV = "ILSRD_FAULT_AT"
 FAULT_POINTS = ("merge-aggregated", "merge-staged", "merge-root-moved", "merge-swapped", "merge-old-removed",
                 "merge-part-removed")
+TARGET_COVERAGE_RANGE = (0.02, 3.0)  # m from the docking port (target coverage starts)
+TARGET_COVERAGE_SPEED = 0.05  # m/s, their top speed
 REPO_ID_PATTERN = re.compile(r"^[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*$")
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": (dyn.STATE_DIM,), "names": list(dyn.STATE_NAMES)},
@@ -88,11 +90,17 @@ class RecordingSettings:
     coverage_steps: int = 300
     coverage_range: tuple[float, float] = (1.2, 125.0)
     max_initial_speed: float = 1.0
+    # Fraction of coverage episodes that start near the docking port instead (`coverage_start`).
+    target_coverage: float = 0.0
 
     @property
     def digest(self) -> str:
-        """What keys the parts recorded with these settings (`provenance.settings_digest`)."""
-        return settings_digest(asdict(self))
+        """What keys the parts recorded with these settings (`provenance.settings_digest`); a
+        zero `target_coverage` is left out, so parts recorded before that field keep their key."""
+        fields = asdict(self)
+        if not fields["target_coverage"]:
+            del fields["target_coverage"]
+        return settings_digest(fields)
 
     def make_env(self):
         import gymnasium as gym
@@ -120,7 +128,13 @@ def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.
     [1 mm/s, max_initial_speed), attitude uniform on SO(3), body rate uniform in
     [−max_initial_rate, max_initial_rate)³ rad/s. Log-uniform, because the last metres and the
     slow drifts, where docking needs centimetre precision, would otherwise be a few per cent of
-    the starts."""
+    the starts.
+
+    With probability `target_coverage` the start is near the docking port instead: at a
+    distance log-uniform in `TARGET_COVERAGE_RANGE` from it (outside the chief's keep-out
+    sphere plus 10 cm) and a speed log-uniform in [1 mm/s, `TARGET_COVERAGE_SPEED`): the
+    still, off-by-decimetres states where a learner that stalls short of the port sits, which
+    the expert, arriving with speed, never visits on its own."""
     def direction() -> np.ndarray:
         u = rng.standard_normal(3)
         return u / np.linalg.norm(u)
@@ -128,8 +142,15 @@ def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.
     def log_uniform(lo: float, hi: float) -> float:
         return float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if hi > lo else lo
 
-    r = log_uniform(*settings.coverage_range) * direction()
-    v = (log_uniform(1e-3, settings.max_initial_speed) if settings.max_initial_speed > 1e-3 else 0.0) * direction()
+    if settings.target_coverage > 0 and rng.uniform() < settings.target_coverage:  # no draw at 0: same starts as before
+        target = np.asarray(settings.env_kwargs.get("target_position", TASK.target_position), dtype=float)
+        clear = settings.env_kwargs.get("keep_out_radius", TASK.keep_out_radius) + 0.1
+        while np.linalg.norm(r := target + log_uniform(*TARGET_COVERAGE_RANGE) * direction()) < clear:
+            pass
+        v = log_uniform(1e-3, TARGET_COVERAGE_SPEED) * direction()
+    else:
+        r = log_uniform(*settings.coverage_range) * direction()
+        v = (log_uniform(1e-3, settings.max_initial_speed) if settings.max_initial_speed > 1e-3 else 0.0) * direction()
     q = rng.standard_normal(4)
     w = rng.uniform(-settings.max_initial_rate, settings.max_initial_rate, 3)
     return np.concatenate([r, v, q / np.linalg.norm(q), w])
@@ -624,6 +645,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="coverage starts: distance from the chief (m), log-uniform")
     p.add_argument("--max-initial-speed", type=float, default=1.0,
                    help="coverage starts: speed log-uniform in [1 mm/s, this) m/s")
+    p.add_argument("--target-coverage", type=float, default=0.0,
+                   help="fraction of coverage episodes that start near the docking port, nearly still (0-1)")
     p.add_argument("--part-frames", type=int, default=PART_FRAMES,
                    help="episodes are recorded in parts of about this many frames: the unit lost on a kill and "
                         "of merge cost (~2 s a part); 1 = one part per episode")
@@ -648,6 +671,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(str(e))
     if min(args.action_noise_std) < 0:
         p.error(f"--action-noise-std must be >= 0, got {args.action_noise_std}")
+    if not 0 <= args.target_coverage <= 1:  # also refuses nan
+        p.error(f"--target-coverage must be in [0, 1], got {args.target_coverage}")
     lo, hi = args.separation_range
     if not 0 < lo <= hi:
         p.error(f"--separation-range must satisfy 0 < LO <= HI, got {lo} {hi}")
@@ -667,7 +692,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         expert=args.expert, episode_steps=args.episode_steps, obs_noise_std=args.obs_noise_std,
         action_noise_std=tuple(args.action_noise_std), separation_range=tuple(args.separation_range),
         max_initial_rate=args.max_initial_rate, coverage_steps=args.coverage_steps,
-        coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed)
+        coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed,
+        target_coverage=args.target_coverage)
     try:
         env = args.settings.make_env().unwrapped
     except ValueError as e:

@@ -68,21 +68,20 @@ def segment_jobs(states: list[tuple[int, int, np.ndarray]], round_: int, policy_
                        initial_state=tuple(state.tolist()), steps=args.segment_steps) for seed, t, state in states]
 
 
-def docking_rate(checkpoint: Path, seeds: list[int], steps: int) -> dict:
-    """Closed-loop success over held-out seeds of the paper's start distribution (all episodes
-    stepped together, as lerobot-eval's vector envs), with the paper's metrics."""
-    import gymnasium as gym
-
+def validation_score(checkpoint: Path, first_seed: int, episodes: int, steps: int, out: Path) -> dict:
+    """Closed-loop docking (final state) of the checkpoint on `episodes` held-out seeds from
+    `first_seed`, through the benchmark's heldout protocol (all episodes stepped together; rows
+    and trajectories kept in `out`, keyed by the checkpoint's digest, so a rerun reuses them)."""
+    from .benchmark.controllers import controller_for_checkpoint
+    from .benchmark.protocols import make_protocol
+    from .benchmark.run import evaluate, load_done
     from .envs import metrics
-    from .envs.rollout import rollout_batch
-    from .policy_controller import PolicyController
 
-    envs = [gym.make(GYM_ID, max_episode_steps=steps) for _ in seeds]
-    task = metrics.DockingTask.from_env(envs[0])
-    trajs = rollout_batch(envs, PolicyController(checkpoint), [{"seed": s} for s in seeds])
-    results = [metrics.episode_metrics(t.states, t.actions, task) for t in trajs]
-    return {"success_rate": float(np.mean([r["success"] for r in results])),
-            "ttp": float(np.mean([r["ttp"] for r in results])), "trp": float(np.mean([r["trp"] for r in results]))}
+    protocol = make_protocol("heldout", episodes=episodes, seed=first_seed)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = evaluate(controller_for_checkpoint(checkpoint), checkpoint, protocol, out, steps, episodes, load_done(out))
+    summary = metrics.summarize([r["metrics"] for r in rows])
+    return {"success_rate": summary["success_rate"], "ttp": summary["ttp"]["mean"], "trp": summary["trp"]["mean"]}
 
 
 def fine_tune(checkpoint: Path, repo_id: str, root: Path, out: Path, steps: int, batch_size: int, device: str,
@@ -132,7 +131,6 @@ def run(args: argparse.Namespace, state: dict) -> list[dict]:
 
     settings = rec.load_settings(args.dataset_root)
     rounds = {e["round"]: e for e in state["rounds"]}
-    eval_seeds = list(range(args.eval_seed, args.eval_seed + args.eval_episodes))
 
     def save() -> None:
         write_atomic(args.output_dir / STATE_FILE,
@@ -140,7 +138,8 @@ def run(args: argparse.Namespace, state: dict) -> list[dict]:
 
     def evaluate(entry: dict, checkpoint: Path) -> None:
         if args.eval_episodes and "success_rate" not in entry:
-            entry.update(docking_rate(checkpoint, eval_seeds, args.eval_steps))
+            entry.update(validation_score(checkpoint, args.eval_seed, args.eval_episodes, args.eval_steps,
+                                          args.output_dir / "validation"))
             save()
         if args.eval_episodes:
             print(f"round {entry['round']}: docking rate {entry['success_rate']:.0%}", flush=True)

@@ -48,12 +48,26 @@ def test_batched_policy_rollout_equals_one_env_at_a_time(checkpoint):
         assert np.allclose(single.actions, traj.actions, atol=1e-5) and single.status == traj.status
 
 
+def test_workers_give_the_same_episodes_as_one_process(tmp_path):
+    """MPC episodes over 2 spawned workers: the same rows (metrics, status, trajectories) as in one process."""
+    common = ["--controllers", "mpc,pd", "--protocols", "heldout", "--episodes", "3", "--episode-steps", "40"]
+    bench.main([*common, "--output-dir", str(tmp_path / "one")])
+    bench.main([*common, "--workers", "2", "--output-dir", str(tmp_path / "two")])
+    one, two = (json.loads((tmp_path / d / "results.json").read_text())["episodes"] for d in ("one", "two"))
+    assert [r["key"] for r in one] == [r["key"] for r in two] and len(one) == 6
+    for a, b in zip(one, two):
+        assert a["metrics"] == b["metrics"] and a["status"] == b["status"]
+        np.testing.assert_array_equal(np.load(tmp_path / "one" / a["trajectory"])["actions"],
+                                      np.load(tmp_path / "two" / b["trajectory"])["actions"])
+
+
 @pytest.mark.parametrize("argv, match", [
     (["--controllers", "mpc,foo"], "unknown controller 'foo'"),
     (["--controllers", "ilsrd"], "needs --checkpoint ilsrd=PATH"),
     (["--protocols", "lunar"], "unknown protocol 'lunar'"),
     (["--checkpoint", "ilsrd=/nonexistent"], "does not exist"),
     (["--runs", "0"], "--runs must be >= 1"),
+    (["--workers", "0"], "--workers must be >= 1"),
 ])
 def test_bad_arguments_are_clear_errors(argv, match, capsys):
     with pytest.raises(SystemExit):

@@ -11,6 +11,7 @@ import pytest
 
 import lerobot_ilsrd  # noqa: F401
 from lerobot_ilsrd.dataset_tools import record as rec
+from lerobot_ilsrd.envs.task import TASK
 from lerobot_ilsrd.envs.rollout import rollout
 
 REPO = "local/test_docking"
@@ -147,6 +148,26 @@ def test_grouped_parts_hold_the_same_episodes(tmp_path):
     a, b = frames(load(roots[0])), frames(load(roots[1]))
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert [m["key"] for m in rec.recorded_episodes(roots[1])] == ["seg-0", "seg-1", "seg-2"]
+
+
+def test_target_coverage_starts_near_the_port_nearly_still():
+    """`target_coverage`: that fraction of coverage starts lies 2 cm-3 m from the port (never inside
+    the chief's keep-out sphere), slower than 5 cm/s; at 0 the starts are the same as before."""
+    plain, near = rec.RecordingSettings(), rec.RecordingSettings(target_coverage=0.4)
+    s = np.array([rec.coverage_start(np.random.default_rng([k, 2]), near) for k in range(2000)])
+    port = np.linalg.norm(s[:, :3] - np.array(TASK.target_position), axis=1)
+    lo, hi = rec.TARGET_COVERAGE_RANGE
+    close = port < 0.3  # log-uniform in [2 cm, 3 m): 0.4 · ln(15)/ln(150) of the starts; plain coverage: ~none
+    assert abs(close.mean() - 0.4 * np.log(0.3 / lo) / np.log(hi / lo)) < 0.04 and port.min() >= lo
+    assert np.linalg.norm(s[:, :3], axis=1).min() > TASK.keep_out_radius + 0.1
+    assert np.mean(np.linalg.norm(s[close, 3:6], axis=1) < rec.TARGET_COVERAGE_SPEED) > 0.97
+    p0 = np.array([rec.coverage_start(np.random.default_rng([k, 2]), plain) for k in range(2000)])
+    assert np.mean(np.linalg.norm(p0[:, :3] - np.array(TASK.target_position), axis=1) < 0.3) < 0.01
+    for k in range(20):
+        np.testing.assert_array_equal(rec.coverage_start(np.random.default_rng([k, 2]), plain),
+                                      rec.coverage_start(np.random.default_rng([k, 2]), rec.RecordingSettings(
+                                          target_coverage=0.0)))
+    assert plain.digest == rec.RecordingSettings(target_coverage=0.0).digest != near.digest
 
 
 def test_coverage_episodes_spread_over_the_state_space_and_are_recorded(tmp_path):

@@ -103,6 +103,15 @@ CONTROLLERS: dict[str, ControllerSpec] = {
 }
 
 
+def controller_for_checkpoint(checkpoint: Path) -> str:
+    """The controller name whose checkpoint type `checkpoint` declares (e.g. "ilsrd")."""
+    kind = checkpoint_type(checkpoint)
+    names = [name for name, spec in CONTROLLERS.items() if spec.checkpoint_type == kind]
+    if not names:
+        raise ValueError(f"{checkpoint} is a {kind!r} checkpoint, which no controller takes")
+    return names[0]
+
+
 def make_controller(name: str, env, checkpoint: Path | None = None):
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose from {sorted(CONTROLLERS)}")

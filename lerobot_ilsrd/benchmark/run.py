@@ -58,10 +58,47 @@ def save_episode(out: Path, key: str, settings: dict, traj: Trajectory, task) ->
     return row
 
 
+_WORKER_SETUP: dict = {}  # in a pool worker: (controller, protocol, steps, checkpoint) → (env, controller)
+
+
+def _episode_in_worker(name: str, checkpoint: Path | None, protocol: Protocol, episode_steps: int,
+                       episode: Episode) -> Trajectory:
+    """One episode in a pool worker (its env and controller are built once per worker)."""
+    import lerobot_ilsrd  # noqa: F401  (registers the env in a spawned worker)
+
+    key = (name, str(checkpoint), protocol.name, json.dumps(protocol.env_kwargs, sort_keys=True), episode_steps)
+    if key not in _WORKER_SETUP:
+        env = protocol.make_env(episode_steps)
+        _WORKER_SETUP[key] = env, make_controller(name, env, checkpoint)
+    env, controller = _WORKER_SETUP[key]
+    return rollout(env, controller, **episode.reset_kwargs())
+
+
+def _unbatched_rollouts(name: str, checkpoint: Path | None, protocol: Protocol, episode_steps: int,
+                        episodes: list[Episode], workers: int, env, controller):
+    """(episode, trajectory) as each finishes: here, or over `workers` spawned processes."""
+    if workers == 1:
+        for episode in episodes:
+            yield episode, rollout(env, controller, **episode.reset_kwargs())
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(_episode_in_worker, name, checkpoint, protocol, episode_steps, e): e for e in episodes}
+        try:
+            for future in as_completed(futures):
+                yield futures[future], future.result()
+        except BaseException:  # Ctrl-C or a failed episode: finished episodes are saved, the rest dropped
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
 def evaluate(name: str, checkpoint: Path | None, protocol: Protocol, out: Path, episode_steps: int,
-             batch_size: int, done: dict) -> list[dict]:
+             batch_size: int, done: dict, workers: int = 1) -> list[dict]:
     """Run the protocol's episodes for one controller that are not in `done` (batched when it
-    can; `done` is updated); returns all its rows in protocol order, with their `index` in it."""
+    can, else over `workers` processes; `done` is updated); returns all its rows in protocol
+    order, with their `index` in it."""
     from tqdm import tqdm
 
     digest = None if checkpoint is None else checkpoint_digest(checkpoint)
@@ -74,18 +111,20 @@ def evaluate(name: str, checkpoint: Path | None, protocol: Protocol, out: Path, 
         controller = make_controller(name, env, checkpoint)
         bar = tqdm(total=len(protocol.episodes), initial=len(protocol.episodes) - len(todo),
                    desc=f"{protocol.name}: {CONTROLLERS[name].label}", unit="ep")
-        batch = batch_size if hasattr(controller, "act_batch") else 1
-        for i in range(0, len(todo), batch):
-            group = todo[i:i + batch]
-            if batch == 1:
-                trajs = [rollout(env, controller, **group[0].reset_kwargs())]
-            else:
-                envs = [protocol.make_env(episode_steps) for _ in group]
-                trajs = rollout_batch(envs, controller, [e.reset_kwargs() for e in group])
-            for episode, traj in zip(group, trajs):
-                key = keys[episode.index]
-                done[key] = save_episode(out, key, settings[episode.index], traj, task)
-                bar.update()
+        if hasattr(controller, "act_batch"):
+            def finished():
+                for i in range(0, len(todo), batch_size):
+                    group = todo[i:i + batch_size]
+                    envs = [protocol.make_env(episode_steps) for _ in group]
+                    yield from zip(group, rollout_batch(envs, controller, [e.reset_kwargs() for e in group]))
+        else:
+            def finished():
+                return _unbatched_rollouts(name, checkpoint, protocol, episode_steps, todo, min(workers, len(todo)),
+                                           env, controller)
+        for episode, traj in finished():
+            key = keys[episode.index]
+            done[key] = save_episode(out, key, settings[episode.index], traj, task)
+            bar.update()
         bar.close()
     return [{**done[keys[e.index]], "index": e.index} for e in protocol.episodes]
 
@@ -138,6 +177,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--inertia-factor", type=float, default=1.2, help="mismatch: true inertia / nominal")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--batch-size", type=int, default=25, help="envs stepped together for learned policies")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes for controllers that act on one env at a time (MPC, PID, PD, SAC, D4PG)")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/benchmark"))
     args = p.parse_args(argv)
     args.controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
@@ -169,7 +210,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         if CONTROLLERS[c].needs_checkpoint and c not in checkpoints:
             p.error(f"controller {c!r} needs --checkpoint {c}=PATH")
     args.checkpoints = checkpoints
-    for name in ("initial_states", "runs", "episodes", "episode_steps", "batch_size"):
+    for name in ("initial_states", "runs", "episodes", "episode_steps", "batch_size", "workers"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     role = seeds.role_of(args.seed)
@@ -201,7 +242,7 @@ def main(argv=None) -> None:
                                seed=args.seed, noise_scale=args.noise_scale, mass_factor=args.mass_factor,
                                inertia_factor=args.inertia_factor) for name in args.protocols]
     rows = {protocol.name: {name: evaluate(name, args.checkpoints.get(name), protocol, args.output_dir,
-                                           args.episode_steps, args.batch_size, done)
+                                           args.episode_steps, args.batch_size, done, args.workers)
                             for name in args.controllers} for protocol in protocols}
     record = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "checkpoints"}
     record["checkpoints"] = {k: {"path": str(v), "digest": checkpoint_digest(v)} for k, v in args.checkpoints.items()}
