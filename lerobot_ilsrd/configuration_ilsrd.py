@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .envs import checks
@@ -19,6 +20,7 @@ PREDICTIONS = ("action", "state")
 ACTION_LOSSES = ("l1", "mse")
 ACTION_TRANSFORMS = ("none", "asinh")
 MAX_AGGREGATION_EXPONENT = 50.0
+RUN_LENGTH_DECAY = 10**9  # "decay over the whole run": LeRobot scales a longer decay down to --steps
 
 
 def validate_state_action_features(config: PreTrainedConfig, policy: str) -> None:
@@ -98,6 +100,9 @@ class ILSRDConfig(PreTrainedConfig):
         combined by normalized_state_loss_weight and physical_loss_weight; kl_weight λ_KL.
     State embedding: multiscale_features adds saturating features of the error to the docking
         target at feature_scale_factors × the docking tolerances (see `StateEncoder`).
+    Optimiser: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm);
+        scheduler_decay_lr: None keeps the rate constant, a number decays it along a cosine to
+        that value over each lerobot-train run's --steps.
     Plant (nominal model for the state servo, and the clip of outputs): action_low/high,
         orbit_radius (m), inertia (diagonal, kg·m²), dt (s).
     """
@@ -160,6 +165,7 @@ class ILSRDConfig(PreTrainedConfig):
     optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 5e-5
     optimizer_grad_clip_norm: float = 10.0
+    scheduler_decay_lr: float | None = None  # each DAgger fine-tune is a run of its own
 
     def __post_init__(self):
         super().__post_init__()
@@ -224,6 +230,8 @@ class ILSRDConfig(PreTrainedConfig):
         checks.positive("dt", self.dt)
         checks.positive("optimizer_lr", self.optimizer_lr)
         checks.positive("optimizer_grad_clip_norm", self.optimizer_grad_clip_norm)
+        if self.scheduler_decay_lr is not None:
+            checks.number("scheduler_decay_lr", self.scheduler_decay_lr, minimum=0, maximum=self.optimizer_lr)
 
     @property
     def horizon(self) -> int:
@@ -244,8 +252,12 @@ class ILSRDConfig(PreTrainedConfig):
         return AdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay,
                            grad_clip_norm=self.optimizer_grad_clip_norm)
 
-    def get_scheduler_preset(self) -> None:
-        return None
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig | None:
+        if self.scheduler_decay_lr is None:
+            return None
+        # LeRobot shortens a decay longer than the run to the run's --steps (and the warm-up with it).
+        return CosineDecayWithWarmupSchedulerConfig(num_warmup_steps=0, num_decay_steps=RUN_LENGTH_DECAY,
+                                                    peak_lr=self.optimizer_lr, decay_lr=self.scheduler_decay_lr)
 
     def validate_features(self) -> None:
         validate_state_action_features(self, "ilsrd")
