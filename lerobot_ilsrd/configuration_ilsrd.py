@@ -5,55 +5,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
-from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .envs import checks
 from .envs.checks import ConfigFieldError
-from .envs.dynamics import ACTION_DIM, STATE_DIM
+from .envs.dynamics import ACTION_DIM
 from .envs.task import TASK
+from .policy_common import ACTION_LOSSES, adamw_preset, validate_plant_fields, validate_state_action_features
 
 DECODER_TARGETS = ("anchored", "zero", "learnable")
 PREDICTIONS = ("action", "state")
-ACTION_LOSSES = ("l1", "mse")
 ACTION_TRANSFORMS = ("none", "asinh")
 MAX_AGGREGATION_EXPONENT = 50.0
 RUN_LENGTH_DECAY = 10**9  # "decay over the whole run": LeRobot scales a longer decay down to --steps
-
-
-def validate_state_action_features(config: PreTrainedConfig, policy: str) -> None:
-    """Raise a ValueError naming the feature unless the config maps `observation.state` (13)
-    to `action` (6), as recorded by `ilsrd-record` and served by `spacecraft_docking`."""
-    state = config.input_features.get(OBS_STATE) if config.input_features else None
-    if state is None or state.type is not FeatureType.STATE or tuple(state.shape) != (STATE_DIM,):
-        raise ValueError(f"{policy} needs input feature '{OBS_STATE}' of type STATE and shape ({STATE_DIM},), "
-                         f"got input_features={config.input_features}")
-    action = config.output_features.get(ACTION) if config.output_features else None
-    if action is None or tuple(action.shape) != (ACTION_DIM,):
-        raise ValueError(f"{policy} needs output feature '{ACTION}' of shape ({ACTION_DIM},), "
-                         f"got output_features={config.output_features}")
-
-
-def require_dataset_stats(dataset_stats: dict | None, policy: str) -> dict:
-    """The training dataset's stats, or a ValueError if they lack the mean/std of
-    `observation.state` or `action` (a dataset without meta/stats.json would train unnormalised)."""
-    missing = [f"{key}.{stat}" for key in (OBS_STATE, ACTION) for stat in ("mean", "std")
-               if stat not in ((dataset_stats or {}).get(key) or {})]
-    if missing:
-        raise ValueError(f"{policy}: the training dataset has no normalisation stats ({', '.join(missing)} missing; "
-                         "is meta/stats.json there?): refusing to train unnormalised. Re-record the dataset or "
-                         "recompute its stats (lerobot.datasets.compute_stats).")
-    return dataset_stats
-
-
-def validate_plant_fields(config: PreTrainedConfig) -> None:
-    """`action_low`/`action_high`: 6 finite numbers each, low < high (thrust N/kg, torque N·m)."""
-    low = checks.numbers("action_low", config.action_low, ACTION_DIM)
-    high = checks.numbers("action_high", config.action_high, ACTION_DIM)
-    if not (low < high).all():
-        raise ValueError(f"action_low must be < action_high, got {config.action_low} and {config.action_high}")
 
 
 @PreTrainedConfig.register_subclass("ilsrd")
@@ -249,8 +215,7 @@ class ILSRDConfig(PreTrainedConfig):
         return self.prediction == "state" or self.aux_state_loss_weight > 0
 
     def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay,
-                           grad_clip_norm=self.optimizer_grad_clip_norm)
+        return adamw_preset(self)
 
     def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig | None:
         if self.scheduler_decay_lr is None:

@@ -7,10 +7,10 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 
-from .configuration_ilsrd import ACTION_LOSSES, ILSRDConfig, validate_plant_fields, validate_state_action_features
 from .envs import checks
 from .envs.checks import ConfigFieldError
 from .envs.task import TASK
+from .policy_common import ACTION_LOSSES, adamw_preset, validate_plant_fields, validate_state_action_features
 
 ACTIVATIONS = ("relu", "gelu")
 
@@ -20,7 +20,8 @@ ACTIVATIONS = ("relu", "gelu")
 class VanillaBCConfig(PreTrainedConfig):
     """Vanilla BC: "a 5-layer MLP network is used instead of a Transformer ... predicts only a
     single action at each timestep, and thus does not employ the temporal aggregation". It
-    shares `ilsrd`'s normalisation, clip to the actuator limits and optimiser preset.
+    shares `ilsrd`'s normalisation, clip to the actuator limits and AdamW preset (`policy_common`),
+    at a constant rate.
 
     Network: n_layers linear layers (13 → hidden_dim → … → 6; the paper's 5), each hidden one
         followed by `activation` ("relu"/"gelu") and, if dropout > 0, dropout.
@@ -66,9 +67,11 @@ class VanillaBCConfig(PreTrainedConfig):
         checks.number("optimizer_weight_decay", self.optimizer_weight_decay, minimum=0)
         checks.positive("optimizer_grad_clip_norm", self.optimizer_grad_clip_norm)
 
-    # The same optimiser preset as ilsrd (AdamW from the optimizer_* fields, no scheduler).
-    get_optimizer_preset = ILSRDConfig.get_optimizer_preset
-    get_scheduler_preset = ILSRDConfig.get_scheduler_preset
+    def get_optimizer_preset(self):
+        return adamw_preset(self)
+
+    def get_scheduler_preset(self) -> None:
+        return None  # a constant rate
 
     def validate_features(self) -> None:
         validate_state_action_features(self, "vanilla_bc")

@@ -23,7 +23,8 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
-from .configuration_ilsrd import ILSRDConfig, require_dataset_stats
+from .configuration_ilsrd import ILSRDConfig
+from .policy_common import require_dataset_stats
 from .envs import dynamics as dyn
 
 
