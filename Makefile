@@ -8,7 +8,7 @@ PYTHON312 ?= $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python
 export HF_HUB_OFFLINE ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: install test demo bench
+.PHONY: install test demo demo-seeds bench
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "error: Python 3.12 not found (set PYTHON312=/path/to/python3.12)"; exit 1; }
@@ -24,6 +24,10 @@ test: install
 
 demo: install
 	$(PY) -m lerobot_ilsrd.demo
+
+# The demo once per training seed (1000, 2000, 3000), then outputs/demo_seeds/summary.md.
+demo-seeds: install
+	$(PY) -m lerobot_ilsrd.reproduce
 
 bench: install
 	$(PY) -m lerobot_ilsrd.bench

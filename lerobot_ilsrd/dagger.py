@@ -29,11 +29,10 @@ import numpy as np
 from .dataset_tools import seeds as seed_ranges
 from .dataset_tools.provenance import checkpoint_digest, settings_digest, write_atomic
 from .envs.task import EPISODE_STEPS, GYM_ID
-from .lerobot_cli import command, offline_env
+from .lerobot_cli import FINAL_CHECKPOINT, lerobot_train, offline_env
 
 STATE_FILE = "dagger.json"
 ROUND_SEED_STRIDE = 1000  # round r rolls the policy out from seeds seed + 1000·r + i
-FINAL_CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 # What a rerun must share with the run in --output-dir (not --rounds, nor the process counts).
 RESUME_FLAGS = ("dataset_root", "repo_id", "policy_path", "rollouts", "rollout_steps", "label_every", "segment_steps",
                 "train_steps", "batch_size", "eval_episodes", "eval_seed", "eval_steps", "seed", "device")
@@ -87,10 +86,9 @@ def validation_score(checkpoint: Path, first_seed: int, episodes: int, steps: in
 def fine_tune(checkpoint: Path, repo_id: str, root: Path, out: Path, steps: int, batch_size: int, device: str,
               num_workers: int) -> Path:
     """`lerobot-train --policy.path=checkpoint` on the dataset; returns the new checkpoint."""
-    cmd = command("lerobot-train", f"--policy.path={checkpoint}", f"--dataset.repo_id={repo_id}",
-                  f"--dataset.root={root}", f"--steps={steps}", f"--batch_size={batch_size}", f"--save_freq={steps}",
-                  f"--output_dir={out}", f"--policy.device={device}", "--policy.push_to_hub=false",
-                  "--wandb.enable=false", f"--num_workers={num_workers}")
+    cmd = lerobot_train(repo_id, root, out, policy_path=checkpoint, options={
+        "steps": steps, "batch_size": batch_size, "save_freq": steps, "policy.device": device,
+        "policy.push_to_hub": False, "wandb.enable": False, "num_workers": num_workers})
     subprocess.run(cmd, check=True, env=offline_env())
     return out / FINAL_CHECKPOINT
 

@@ -6,6 +6,8 @@ import os
 import sys
 from pathlib import Path
 
+FINAL_CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"  # under a lerobot-train --output_dir
+
 
 def command(tool: str, *args) -> list[str]:
     """argv for a console script installed beside the running interpreter."""
@@ -15,3 +17,16 @@ def command(tool: str, *args) -> list[str]:
 def offline_env(**extra: str) -> dict[str, str]:
     """The environment for a stage: HF_HUB_OFFLINE=1 unless the caller set it, plus `extra`."""
     return {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1"), **extra}
+
+
+def lerobot_train(repo_id: str, root: Path, output_dir: Path, *, config_path: Path | None = None,
+                  policy_path: Path | None = None, options: dict | None = None) -> list[str]:
+    """argv of `lerobot-train` on the local dataset `root`: from a preset (`config_path`) or
+    from a checkpoint (`policy_path`, a fine-tune), with `options` as ``--key=value`` (bools
+    lower-case); its final checkpoint is ``output_dir / FINAL_CHECKPOINT``."""
+    if (config_path is None) == (policy_path is None):
+        raise ValueError("lerobot_train needs exactly one of config_path and policy_path")
+    start = f"--config_path={config_path}" if config_path is not None else f"--policy.path={policy_path}"
+    flags = [f"--{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in (options or {}).items()]
+    return command("lerobot-train", start, f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+                   f"--output_dir={output_dir}", *flags)

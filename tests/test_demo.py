@@ -1,6 +1,7 @@
 """The whole demo pipeline on tiny settings: record → lerobot-train ×2 → DAgger → lerobot-eval →
-benchmark → report, through the real CLIs; then it resumes without redoing a stage, and refuses
-other settings in the same output dir."""
+benchmark → report, through the real CLIs (launched by the per-seed harness `reproduce`, which
+summarises it); then it resumes without redoing a stage, and refuses other settings in the same
+output dir."""
 
 import json
 import subprocess
@@ -20,9 +21,12 @@ def demo(out, *extra):
 
 
 def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path):
-    out = tmp_path / "demo"
-    first = demo(out)
+    first = subprocess.run([sys.executable, "-m", "lerobot_ilsrd.reproduce", "--seeds", "1000", "--output-dir",
+                            str(tmp_path / "seeds"), *TINY], env=ENV, capture_output=True, text=True, timeout=900)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    out = tmp_path / "seeds" / "seed_1000"
+    summary = (tmp_path / "seeds" / "summary.md").read_text()
+    assert "| 1000 | " in summary and "of 1 [" in summary
     stages = json.loads((out / "stages.json").read_text())["done"]
     assert list(stages) == ["record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval", "benchmark"]
     report = (out / "report.md").read_text()

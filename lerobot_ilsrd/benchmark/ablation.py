@@ -19,7 +19,7 @@ from pathlib import Path
 
 from ..envs.task import EPISODE_STEPS
 from ..dataset_tools.provenance import dataset_digest, write_atomic
-from ..lerobot_cli import command, offline_env
+from ..lerobot_cli import FINAL_CHECKPOINT, lerobot_train, offline_env
 from ..presets import preset_path
 from . import report
 from .protocols import make_protocol
@@ -46,7 +46,7 @@ def slug(name: str) -> str:
 def train_variant(name: str, overrides: dict, args, out: Path) -> Path:
     """`lerobot-train` for one variant, unless its checkpoint exists from the same base config,
     overrides, steps and dataset (recorded in ``variant.json``); other settings are refused."""
-    checkpoint = out / "train" / "checkpoints" / "last" / "pretrained_model"
+    checkpoint = out / "train" / FINAL_CHECKPOINT
     settings = {"variant": name, "overrides": overrides, "steps": args.steps, "device": args.device,
                 "config": json.loads(args.config_path.read_text()), "dataset": dataset_digest(args.dataset_root)}
     record = out / "variant.json"
@@ -61,11 +61,9 @@ def train_variant(name: str, overrides: dict, args, out: Path) -> Path:
     shutil.rmtree(out / "train", ignore_errors=True)  # an interrupted training starts again
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(record, json.dumps(settings, indent=1))
-    cmd = command("lerobot-train", f"--config_path={args.config_path}", f"--dataset.repo_id={args.repo_id}",
-                  f"--dataset.root={args.dataset_root}", f"--output_dir={out / 'train'}",
-                  f"--policy.device={args.device}", f"--job_name={slug(name)}")
-    cmd += [f"--steps={args.steps}"] if args.steps else []
-    cmd += [f"--policy.{k}={v}" for k, v in overrides.items()]
+    cmd = lerobot_train(args.repo_id, args.dataset_root, out / "train", config_path=args.config_path, options={
+        "policy.device": args.device, "job_name": slug(name), **({"steps": args.steps} if args.steps else {}),
+        **{f"policy.{k}": v for k, v in overrides.items()}})
     print(f"[ablation] training {name}: {' '.join(cmd[1:])}", flush=True)
     if subprocess.run(cmd, env=offline_env()).returncode:
         sys.exit(f"ilsrd-ablation: error: lerobot-train failed for variant {name!r} (its output is above)")
