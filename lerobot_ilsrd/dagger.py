@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -35,7 +36,7 @@ STATE_FILE = "dagger.json"
 ROUND_SEED_STRIDE = 1000  # round r rolls the policy out from seeds seed + 1000·r + i
 # What a rerun must share with the run in --output-dir (not --rounds, nor the process counts).
 RESUME_FLAGS = ("dataset_root", "repo_id", "policy_path", "rollouts", "rollout_steps", "label_every", "segment_steps",
-                "train_steps", "batch_size", "eval_episodes", "eval_seed", "eval_steps", "seed", "device")
+                "train_steps", "batch_size", "eval_episodes", "eval_seed", "eval_steps", "seed", "device", "decay_lr")
 
 
 def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int,
@@ -84,11 +85,13 @@ def validation_score(checkpoint: Path, first_seed: int, episodes: int, steps: in
 
 
 def fine_tune(checkpoint: Path, repo_id: str, root: Path, out: Path, steps: int, batch_size: int, device: str,
-              num_workers: int) -> Path:
-    """`lerobot-train --policy.path=checkpoint` on the dataset; returns the new checkpoint."""
+              num_workers: int, decay_lr: float | None = None) -> Path:
+    """`lerobot-train --policy.path=checkpoint` on the dataset (with a cosine decay of the learning
+    rate to `decay_lr` over the fine-tune if given, an `ilsrd` option); returns the new checkpoint."""
     cmd = lerobot_train(repo_id, root, out, policy_path=checkpoint, options={
         "steps": steps, "batch_size": batch_size, "save_freq": steps, "policy.device": device,
-        "policy.push_to_hub": False, "wandb.enable": False, "num_workers": num_workers})
+        "policy.push_to_hub": False, "wandb.enable": False, "num_workers": num_workers,
+        **({} if decay_lr is None else {"policy.scheduler_decay_lr": decay_lr})})
     subprocess.run(cmd, check=True, env=offline_env())
     return out / FINAL_CHECKPOINT
 
@@ -117,7 +120,7 @@ def train_round(r: int, checkpoint: Path, digest: str, settings, args) -> dict:
         shutil.rmtree(round_dir)
     print(f"round {r}: fine-tuning for {args.train_steps} steps", flush=True)
     out = fine_tune(checkpoint, args.repo_id, args.dataset_root, round_dir, args.train_steps, args.batch_size,
-                    args.device, args.num_workers)
+                    args.device, args.num_workers, args.decay_lr)
     return {"round": r, "start": digest, "checkpoint": str(out), "digest": checkpoint_digest(out),
             "segments": len(jobs), "new_segments": new, "episodes": n}
 
@@ -211,6 +214,9 @@ def main(argv=None) -> None:
     p.add_argument("--workers", type=int, default=1, help="expert labelling processes")
     p.add_argument("--num-workers", type=int, default=1, help="lerobot-train data-loading workers")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--decay-lr", type=float, default=None,
+                   help="fine-tunes decay the learning rate along a cosine to this (ilsrd's scheduler_decay_lr); "
+                        "default: the checkpoint's own schedule")
     args = p.parse_args(argv)
     for name in ("rounds", "rollouts", "rollout_steps", "label_every", "segment_steps", "train_steps",
                  "batch_size", "workers", "eval_steps"):
@@ -219,6 +225,8 @@ def main(argv=None) -> None:
     for name in ("eval_episodes", "eval_seed", "seed", "num_workers"):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.decay_lr is not None and not (math.isfinite(args.decay_lr) and args.decay_lr >= 0):
+        p.error(f"--decay-lr must be finite and >= 0, got {args.decay_lr}")
     if args.rollouts > ROUND_SEED_STRIDE:
         p.error(f"--rollouts must be <= {ROUND_SEED_STRIDE} (round r rolls out seeds seed+{ROUND_SEED_STRIDE}·r+i), "
                 f"got {args.rollouts}")

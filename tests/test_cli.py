@@ -27,8 +27,11 @@ def test_dagger_round_labels_visited_states_and_fine_tunes(checkpoint, tiny_data
     shutil.copytree(tiny_dataset, root)
     run([BIN / "ilsrd-dagger", "--dataset-root", root, "--repo-id", REPO, "--policy-path", checkpoint,
          "--rounds", "1", "--rollouts", "1", "--rollout-steps", "40", "--label-every", "20", "--segment-steps", "10",
-         "--train-steps", "2", "--batch-size", "4", "--eval-episodes", "1", "--eval-steps", "20", "--output-dir", tmp_path / "dagger"], tmp_path)
+         "--train-steps", "2", "--batch-size", "4", "--eval-episodes", "1", "--eval-steps", "20", "--decay-lr", "1e-5",
+         "--output-dir", tmp_path / "dagger"], tmp_path)
     history = json.loads((tmp_path / "dagger" / "dagger.json").read_text())["rounds"]
+    config = json.loads((Path(history[1]["checkpoint"]) / "config.json").read_text())
+    assert config["scheduler_decay_lr"] == 1e-5  # the fine-tune decayed its rate
     assert [h["round"] for h in history] == [0, 1] and history[1]["segments"] == 3  # states 0, 20, 40
     episodes = rec.recorded_episodes(root)
     assert len(episodes) == 5 and episodes[-1]["key"].startswith("dagger-r01") and episodes[-1]["length"] == 10

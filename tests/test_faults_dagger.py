@@ -104,6 +104,7 @@ def test_a_new_policy_labels_new_segments(checkpoint, finished, tmp_path, capsys
     ("--rounds", "0", "--rounds must be >= 1, got 0"), ("--seed", "-1", "--seed must be >= 0, got -1"),
     ("--num-workers", "-2", "--num-workers must be >= 0, got -2"),
     ("--policy-path", "/nonexistent", "--policy-path /nonexistent is not a pretrained_model folder"),
+    ("--decay-lr", "nan", "--decay-lr must be finite and >= 0, got nan"),
 ])
 def test_bad_arguments_are_clear_errors(flag, value, match, tiny_dataset, checkpoint, tmp_path, capsys):
     args = {"--dataset-root": tiny_dataset, "--policy-path": checkpoint, "--output-dir": tmp_path / "out", flag: value}
