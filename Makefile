@@ -23,11 +23,11 @@ test: install
 	$(PY) -m pytest -q tests
 
 demo: install
-	$(PY) -m lerobot_ilsrd.demo
+	$(PY) -m lerobot_ilsrd.workflows.demo
 
 # The demo once per training seed (1000, 2000, 3000), then outputs/demo_seeds/summary.md.
 demo-seeds: install
-	$(PY) -m lerobot_ilsrd.reproduce
+	$(PY) -m lerobot_ilsrd.workflows.reproduce
 
 bench: install
-	$(PY) -m lerobot_ilsrd.bench
+	$(PY) -m lerobot_ilsrd.workflows.perf

@@ -66,6 +66,7 @@ FAULT_POINTS = ("merge-aggregated", "merge-staged", "merge-root-moved", "merge-s
                 "merge-part-removed")
 TARGET_COVERAGE_RANGE = (0.02, 3.0)  # m from the docking port (target coverage starts)
 TARGET_COVERAGE_SPEED = 0.05  # m/s, their top speed
+EXPERTS = ("mpc", "pd")  # the controllers that label demonstrations: the paper's MPC, a fast PD reference
 REPO_ID_PATTERN = re.compile(r"^[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*$")
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": (dyn.STATE_DIM,), "names": list(dyn.STATE_NAMES)},
@@ -180,16 +181,12 @@ def _embed_images_if_any(dataset):
 
 
 def make_expert(name: str, env):
-    """The expert controller by name: ``mpc`` (the paper's expert) or ``pd`` (fast reference)."""
-    if name == "mpc":
-        from .mpc import MPCExpert
+    """The expert controller by name (one of `EXPERTS`), from the controller registry."""
+    from ..controllers.registry import make_controller
 
-        return MPCExpert.from_env(env)
-    if name == "pd":
-        from .pd import PDController
-
-        return PDController.from_env(env)
-    raise ValueError(f"expert must be 'mpc' or 'pd', got {name!r}")
+    if name not in EXPERTS:
+        raise ValueError(f"expert must be one of {EXPERTS}, got {name!r}")
+    return make_controller(name, env)
 
 
 def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: Path, repo_id: str,
@@ -629,7 +626,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed+i (coverage episode i: "
                    "1,000,000+seed+i; see lerobot_ilsrd.dataset_tools.seeds)")
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--expert", choices=("mpc", "pd"), default="mpc")
+    p.add_argument("--expert", choices=EXPERTS, default="mpc")
     p.add_argument("--obs-noise-std", type=float, default=0.0, help="sensor noise std on every state component")
     p.add_argument("--action-noise-std", type=float, nargs=2, default=(0.0, 0.0), metavar=("THRUST", "TORQUE"),
                    help="Gaussian noise on the EXECUTED action (N/kg, N·m); the clean expert action is recorded")

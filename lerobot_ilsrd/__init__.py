@@ -9,10 +9,10 @@ import logging
 import gymnasium as gym
 from gymnasium.envs.registration import WrapperSpec
 
-from .configuration_ilsrd import ILSRDConfig
-from .configuration_vanilla_bc import VanillaBCConfig  # registers the policy type `vanilla_bc`
+from .policies.ilsrd.configuration_ilsrd import ILSRDConfig
+from .policies.vanilla_bc.configuration_vanilla_bc import VanillaBCConfig  # registers the policy type `vanilla_bc`
 from .envs.lerobot_env import EPISODE_STEPS, GYM_ID, SpacecraftDockingEnvConfig
-from .processor_ilsrd import ClipActionProcessorStep  # registers the step for pipeline loading
+from .policies.ilsrd.processor_ilsrd import ClipActionProcessorStep  # registers the step for pipeline loading
 
 
 

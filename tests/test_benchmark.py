@@ -12,7 +12,7 @@ from lerobot_ilsrd.benchmark import run as bench
 from lerobot_ilsrd.benchmark.protocols import make_protocol
 from lerobot_ilsrd.envs import metrics
 from lerobot_ilsrd.envs.rollout import rollout, rollout_batch
-from lerobot_ilsrd.policy_controller import PolicyController
+from lerobot_ilsrd.controllers.policy import PolicyController
 
 
 def test_tiny_benchmark_writes_table_json_figures_and_resumes(checkpoint, tmp_path, capsys):

@@ -16,12 +16,12 @@ TINY = ["--expert", "pd", "--episodes", "1", "--coverage-episodes", "2", "--epis
 
 
 def demo(out, *extra):
-    return subprocess.run([sys.executable, "-m", "lerobot_ilsrd.demo", "--output-dir", str(out), *TINY, *extra],
+    return subprocess.run([sys.executable, "-m", "lerobot_ilsrd.workflows.demo", "--output-dir", str(out), *TINY, *extra],
                           env=ENV, capture_output=True, text=True, timeout=900)
 
 
 def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path):
-    first = subprocess.run([sys.executable, "-m", "lerobot_ilsrd.reproduce", "--seeds", "1000", "--output-dir",
+    first = subprocess.run([sys.executable, "-m", "lerobot_ilsrd.workflows.reproduce", "--seeds", "1000", "--output-dir",
                             str(tmp_path / "seeds"), *TINY], env=ENV, capture_output=True, text=True, timeout=900)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     out = tmp_path / "seeds" / "seed_1000"

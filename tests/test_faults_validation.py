@@ -11,11 +11,11 @@ import pytest
 import torch
 
 import lerobot_ilsrd  # noqa: F401
-from lerobot_ilsrd.configuration_ilsrd import MAX_AGGREGATION_EXPONENT, ILSRDConfig
-from lerobot_ilsrd.configuration_vanilla_bc import VanillaBCConfig
+from lerobot_ilsrd.policies.ilsrd.configuration_ilsrd import MAX_AGGREGATION_EXPONENT, ILSRDConfig
+from lerobot_ilsrd.policies.vanilla_bc.configuration_vanilla_bc import VanillaBCConfig
 from lerobot_ilsrd.envs.checks import ConfigFieldError
 from lerobot_ilsrd.envs.lerobot_env import SpacecraftDockingEnvConfig
-from lerobot_ilsrd.modeling_ilsrd import ILSRDPolicy
+from lerobot_ilsrd.policies.ilsrd.modeling_ilsrd import ILSRDPolicy
 
 from conftest import BIN, ENV, REPO
 from test_policy import FEATURES, STATS

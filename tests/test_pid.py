@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import lerobot_ilsrd  # noqa: F401
-from lerobot_ilsrd.benchmark.pid import PIDController, PILoop, SecondOrderLowPass
+from lerobot_ilsrd.controllers.pid import PIDController, PILoop, SecondOrderLowPass
 from lerobot_ilsrd.envs.rollout import rollout
 
 Q = np.array([0.3, -0.5, 0.6, 0.55]) / np.linalg.norm([0.3, -0.5, 0.6, 0.55])

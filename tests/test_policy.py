@@ -8,10 +8,10 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 import lerobot_ilsrd  # noqa: F401
-from lerobot_ilsrd.configuration_ilsrd import ILSRDConfig
+from lerobot_ilsrd.policies.ilsrd.configuration_ilsrd import ILSRDConfig
 from lerobot_ilsrd.envs.checks import ConfigFieldError
-from lerobot_ilsrd.modeling_ilsrd import ILSRDPolicy, densify
-from lerobot_ilsrd.processor_ilsrd import make_ilsrd_pre_post_processors
+from lerobot_ilsrd.policies.ilsrd.modeling_ilsrd import ILSRDPolicy, densify
+from lerobot_ilsrd.policies.ilsrd.processor_ilsrd import make_ilsrd_pre_post_processors
 
 from conftest import fit
 

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 import lerobot_ilsrd  # noqa: F401
-from lerobot_ilsrd.configuration_ilsrd import ILSRDConfig
-from lerobot_ilsrd.configuration_vanilla_bc import VanillaBCConfig
+from lerobot_ilsrd.policies.ilsrd.configuration_ilsrd import ILSRDConfig
+from lerobot_ilsrd.policies.vanilla_bc.configuration_vanilla_bc import VanillaBCConfig
 from lerobot_ilsrd.dataset_tools import record as rec
 from lerobot_ilsrd.dataset_tools.mpc import MPCExpert
 from lerobot_ilsrd.dataset_tools.pd import PDController
-from lerobot_ilsrd.benchmark.pid import PIDController
+from lerobot_ilsrd.controllers.pid import PIDController
 from lerobot_ilsrd.envs import dynamics as dyn
 from lerobot_ilsrd.envs import metrics
 from lerobot_ilsrd.envs.lerobot_env import SpacecraftDockingEnvConfig

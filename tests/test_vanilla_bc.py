@@ -9,11 +9,11 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 import lerobot_ilsrd  # noqa: F401
-from lerobot_ilsrd.configuration_vanilla_bc import VanillaBCConfig
+from lerobot_ilsrd.policies.vanilla_bc.configuration_vanilla_bc import VanillaBCConfig
 from lerobot_ilsrd.envs.checks import ConfigFieldError
-from lerobot_ilsrd.modeling_vanilla_bc import VanillaBCPolicy
+from lerobot_ilsrd.policies.vanilla_bc.modeling_vanilla_bc import VanillaBCPolicy
 from lerobot_ilsrd.presets import preset_path
-from lerobot_ilsrd.processor_vanilla_bc import make_vanilla_bc_pre_post_processors
+from lerobot_ilsrd.policies.vanilla_bc.processor_vanilla_bc import make_vanilla_bc_pre_post_processors
 
 from conftest import BIN, REPO, fit, run
 
@@ -104,7 +104,7 @@ def test_cpu_config_file_is_a_valid_vanilla_bc_config():
 
 def test_lerobot_train_writes_a_checkpoint_that_runs_in_the_env(tiny_dataset, tmp_path):
     """Needs `lerobot_ilsrd/__init__.py` to import `configuration_vanilla_bc` (plugin registration)."""
-    from lerobot_ilsrd.policy_controller import PolicyController
+    from lerobot_ilsrd.controllers.policy import PolicyController
 
     out_dir = tmp_path / "train"
     run([BIN / "lerobot-train", "--policy.type=vanilla_bc", f"--dataset.repo_id={REPO}", f"--dataset.root={tiny_dataset}",

@@ -27,7 +27,7 @@ from ..dataset_tools import seeds
 from ..envs import metrics
 from ..envs.rollout import Trajectory, rollout, rollout_batch
 from . import report
-from .controllers import CONTROLLERS, checkpoint_type, make_controller
+from ..controllers.registry import CONTROLLERS, checkpoint_type, make_controller
 from .protocols import HELDOUT_SEED, PROTOCOLS, Episode, Protocol, make_protocol
 
 EPISODES_FILE = "episodes.jsonl"

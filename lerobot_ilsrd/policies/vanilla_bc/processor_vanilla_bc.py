@@ -7,7 +7,7 @@ import torch
 from lerobot.processor import PolicyProcessorPipeline
 
 from .configuration_vanilla_bc import VanillaBCConfig
-from .processor_ilsrd import make_ilsrd_pre_post_processors
+from ..ilsrd.processor_ilsrd import make_ilsrd_pre_post_processors
 
 
 def make_vanilla_bc_pre_post_processors(

@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset_tools import seeds as seed_ranges
-from .dataset_tools.provenance import checkpoint_digest, settings_digest, write_atomic
-from .envs.task import EPISODE_STEPS, GYM_ID
-from .lerobot_cli import FINAL_CHECKPOINT, lerobot_train, offline_env
+from ..dataset_tools import seeds as seed_ranges
+from ..dataset_tools.provenance import checkpoint_digest, settings_digest, write_atomic
+from ..envs.task import EPISODE_STEPS, GYM_ID
+from ..lerobot_cli import FINAL_CHECKPOINT, lerobot_train, offline_env
 
 STATE_FILE = "dagger.json"
 ROUND_SEED_STRIDE = 1000  # round r rolls the policy out from seeds seed + 1000·r + i
@@ -44,8 +44,8 @@ def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int,
     """(rollout seed, step, true state) every `every` steps along policy rollouts from `seeds`,
     all stepped together as lerobot-eval's vector envs (terminal states of crashes and
     divergences dropped)."""
-    from .envs.rollout import rollout_batch
-    from .policy_controller import PolicyController
+    from ..envs.rollout import rollout_batch
+    from ..controllers.policy import PolicyController
 
     envs = [settings.make_env() for _ in seeds]
     trajs = rollout_batch(envs, PolicyController(checkpoint), [{"seed": s} for s in seeds], max_steps=steps)
@@ -59,7 +59,7 @@ def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int,
 def segment_jobs(states: list[tuple[int, int, np.ndarray]], round_: int, policy_digest: str, args) -> list:
     """The expert segments from visited states, keyed by the policy rolled out, the settings that
     shape the segments, the round, the rollout seed and the step."""
-    from .dataset_tools.record import EpisodeJob
+    from ..dataset_tools.record import EpisodeJob
 
     shape = settings_digest({"rollout_steps": args.rollout_steps, "label_every": args.label_every,
                              "segment_steps": args.segment_steps})[:6]
@@ -72,10 +72,10 @@ def validation_score(checkpoint: Path, first_seed: int, episodes: int, steps: in
     """Closed-loop docking (final state) of the checkpoint on `episodes` held-out seeds from
     `first_seed`, through the benchmark's heldout protocol (all episodes stepped together; rows
     and trajectories kept in `out`, keyed by the checkpoint's digest, so a rerun reuses them)."""
-    from .benchmark.controllers import controller_for_checkpoint
-    from .benchmark.protocols import make_protocol
-    from .benchmark.run import evaluate, load_done
-    from .envs import metrics
+    from ..controllers.registry import controller_for_checkpoint
+    from ..benchmark.protocols import make_protocol
+    from ..benchmark.run import evaluate, load_done
+    from ..envs import metrics
 
     protocol = make_protocol("heldout", episodes=episodes, seed=first_seed)
     out.mkdir(parents=True, exist_ok=True)
@@ -105,7 +105,7 @@ def complete(checkpoint: Path, digest: str) -> bool:
 def train_round(r: int, checkpoint: Path, digest: str, settings, args) -> dict:
     """Label the current policy's visited states (resumable through the recorder's keys) and
     fine-tune it into ``round_<r>``; returns the round's record (without evaluation)."""
-    from .dataset_tools import record as rec
+    from ..dataset_tools import record as rec
 
     seeds = [args.seed + ROUND_SEED_STRIDE * r + i for i in range(args.rollouts)]
     jobs = segment_jobs(visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every),
@@ -128,7 +128,7 @@ def train_round(r: int, checkpoint: Path, digest: str, settings, args) -> dict:
 def run(args: argparse.Namespace, state: dict) -> list[dict]:
     """The rounds up to ``--rounds`` (round 0: the starting policy's evaluation), reusing those
     in `state` (dagger.json) that are finished and follow on from the current starting checkpoint."""
-    from .dataset_tools import record as rec
+    from ..dataset_tools import record as rec
 
     settings = rec.load_settings(args.dataset_root)
     rounds = {e["round"]: e for e in state["rounds"]}

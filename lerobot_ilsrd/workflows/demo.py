@@ -31,14 +31,15 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .dataset_tools import seeds
-from .dataset_tools.provenance import write_atomic
-from .envs.metrics import wilson_interval
-from .lerobot_cli import command, offline_env
-from .presets import preset_path
+from ..dataset_tools import seeds
+from ..dataset_tools.provenance import write_atomic
+from ..dataset_tools.record import EXPERTS
+from ..envs.metrics import wilson_interval
+from ..envs.task import EPISODE_STEPS
+from ..lerobot_cli import FINAL_CHECKPOINT, command, lerobot_train, offline_env
+from ..presets import preset_path
 
 REPO_ID = "local/spacecraft_docking_demo"
-FINAL_CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 STAGES_FILE = "stages.json"
 STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval", "benchmark")
 
@@ -96,10 +97,9 @@ class Stages:
 
 
 def train_command(preset: str, steps: int, dataset: Path, out: Path, args) -> list:
-    return command("lerobot-train", f"--config_path={preset_path(preset)}", f"--dataset.repo_id={REPO_ID}",
-                   f"--dataset.root={dataset}", f"--steps={steps}", f"--save_freq={steps}", f"--output_dir={out}",
-                   f"--seed={args.seed}", f"--num_workers={args.num_workers}", f"--job_name=demo_{preset}",
-                   *([f"--batch_size={args.batch_size}"] if args.batch_size else []))
+    return lerobot_train(REPO_ID, dataset, out, config_path=preset_path(preset), options={
+        "steps": steps, "save_freq": steps, "seed": args.seed, "num_workers": args.num_workers,
+        "job_name": f"demo_{preset}", **({"batch_size": args.batch_size} if args.batch_size else {})})
 
 
 def final_ilsrd(out: Path) -> Path:
@@ -152,23 +152,28 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
-    p.add_argument("--expert", choices=("mpc", "pd"), default="mpc")
+    p.add_argument("--expert", choices=EXPERTS, default="mpc")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
-    p.add_argument("--episode-steps", type=int, default=2500)
+    p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--coverage-steps", type=int, default=300)
-    p.add_argument("--ilsrd-steps", type=int, default=5000)
-    p.add_argument("--bc-steps", type=int, default=1500)
+    p.add_argument("--target-coverage", type=float, default=0.0,
+                   help="fraction of coverage episodes starting near the port, nearly still (ilsrd-record)")
+    p.add_argument("--ilsrd-steps", type=int, default=3000)
+    p.add_argument("--bc-steps", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=None, help="override the presets' batch size")
-    p.add_argument("--dagger-rounds", type=int, default=1)
+    p.add_argument("--dagger-rounds", type=int, default=3)
     p.add_argument("--dagger-rollouts", type=int, default=10)
-    p.add_argument("--label-every", type=int, default=25)
+    p.add_argument("--label-every", type=int, default=50)
     p.add_argument("--segment-steps", type=int, default=100)
-    p.add_argument("--dagger-train-steps", type=int, default=2000)
+    p.add_argument("--dagger-train-steps", type=int, default=1200)
+    p.add_argument("--dagger-decay-lr", type=float, default=1e-5,
+                   help="DAgger fine-tunes decay the learning rate along a cosine to this (ilsrd-dagger --decay-lr)")
     p.add_argument("--validation-episodes", type=int, default=20, help="DAgger's per-round score")
     p.add_argument("--test-episodes", type=int, default=20)
     p.add_argument("--test-seed", type=int, default=seeds.first("test"))
-    p.add_argument("--workers", type=int, default=2, help="expert processes (recording, DAgger labelling)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="expert processes (recording, DAgger labelling, the benchmark's MPC and PID episodes)")
     p.add_argument("--num-workers", type=int, default=1, help="lerobot-train data-loading workers")
     args = p.parse_args(argv)
     for name in ("episode_steps", "coverage_steps", "ilsrd_steps", "bc_steps", "dagger_rounds", "dagger_rollouts",
@@ -201,7 +206,7 @@ def main(argv=None) -> None:
     stages.run("record", command(
         "ilsrd-record", "--repo-id", REPO_ID, "--root", dataset, "--num-episodes", args.episodes,
         "--coverage-episodes", args.coverage_episodes, "--episode-steps", steps, "--coverage-steps",
-        args.coverage_steps, "--workers", args.workers, "--expert", args.expert,
+        args.coverage_steps, "--target-coverage", args.target_coverage, "--workers", args.workers, "--expert", args.expert,
         *(["--resume"] if dataset.exists() else [])))
     # Vanilla BC is the paper's plain baseline: it learns from the demonstrations only, so it
     # trains before DAgger grows the dataset.
@@ -215,17 +220,19 @@ def main(argv=None) -> None:
         "--rollouts", args.dagger_rollouts, "--rollout-steps", steps, "--label-every", args.label_every,
         "--segment-steps", args.segment_steps, "--train-steps", args.dagger_train_steps,
         "--batch-size", args.batch_size or 64, "--eval-episodes", args.validation_episodes, "--eval-steps", steps,
+        *(["--decay-lr", args.dagger_decay_lr] if args.dagger_decay_lr is not None else []),
         "--workers", args.workers, "--num-workers", args.num_workers))
     ilsrd, bc = final_ilsrd(out), out / "train_vanilla_bc" / FINAL_CHECKPOINT
     stages.run("lerobot_eval", command(
         "lerobot-eval", f"--policy.path={ilsrd}", "--env.type=spacecraft_docking", f"--env.episode_length={steps}",
         "--env.success_at_end=true", f"--eval.n_episodes={args.test_episodes}",
-        f"--eval.batch_size={min(args.test_episodes, 10)}", f"--seed={args.test_seed}", "--policy.device=cpu",
+        f"--eval.batch_size={min(args.test_episodes, 25)}",
+        "--eval.use_async_envs=false", f"--seed={args.test_seed}", "--policy.device=cpu",
         f"--output_dir={out / 'lerobot_eval'}"), reset=out / "lerobot_eval")
     stages.run("benchmark", command(
         "ilsrd-benchmark", "--controllers", "mpc,pid,bc,ilsrd", "--checkpoint", f"bc={bc}", "--checkpoint",
         f"ilsrd={ilsrd}", "--protocols", "heldout", "--episodes", args.test_episodes, "--seed", args.test_seed,
-        "--episode-steps", steps, "--output-dir", out / "benchmark"))
+        "--episode-steps", steps, "--workers", args.workers, "--output-dir", out / "benchmark"))
     print("\n" + write_report(out, args, stages))
 
 

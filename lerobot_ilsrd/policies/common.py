@@ -8,8 +8,8 @@ from lerobot.configs import FeatureType, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from .envs import checks
-from .envs.dynamics import ACTION_DIM, STATE_DIM
+from ..envs import checks
+from ..envs.dynamics import ACTION_DIM, STATE_DIM
 
 ACTION_LOSSES = ("l1", "mse")
 

@@ -75,7 +75,7 @@ def _pd(env, checkpoint):
 
 
 def _lerobot_policy(env, checkpoint):
-    from ..policy_controller import PolicyController
+    from .policy import PolicyController
 
     return PolicyController(checkpoint)
 

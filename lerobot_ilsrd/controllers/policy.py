@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .envs.lerobot_env import SpacecraftDockingEnvConfig
+from ..envs.lerobot_env import SpacecraftDockingEnvConfig
 
 
 class PolicyController:

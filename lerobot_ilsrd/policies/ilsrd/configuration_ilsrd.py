@@ -9,11 +9,11 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
-from .envs import checks
-from .envs.checks import ConfigFieldError
-from .envs.dynamics import ACTION_DIM
-from .envs.task import TASK
-from .policy_common import ACTION_LOSSES, adamw_preset, validate_plant_fields, validate_state_action_features
+from ...envs import checks
+from ...envs.checks import ConfigFieldError
+from ...envs.dynamics import ACTION_DIM
+from ...envs.task import TASK
+from ..common import ACTION_LOSSES, adamw_preset, validate_plant_fields, validate_state_action_features
 
 DECODER_TARGETS = ("anchored", "zero", "learnable")
 PREDICTIONS = ("action", "state")

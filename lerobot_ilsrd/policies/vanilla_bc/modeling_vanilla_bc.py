@@ -9,9 +9,9 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
-from .policy_common import require_dataset_stats
+from ..common import require_dataset_stats
 from .configuration_vanilla_bc import VanillaBCConfig
-from .envs.dynamics import ACTION_DIM, STATE_DIM
+from ...envs.dynamics import ACTION_DIM, STATE_DIM
 
 
 class VanillaBCPolicy(PreTrainedPolicy):

@@ -24,8 +24,8 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
 from .configuration_ilsrd import ILSRDConfig
-from .policy_common import require_dataset_stats
-from .envs import dynamics as dyn
+from ..common import require_dataset_stats
+from ...envs import dynamics as dyn
 
 
 class StateEncoder(nn.Module):

@@ -1,6 +1,6 @@
 """`make bench`: performance figures, one `name: value unit` per line.
 
-`python -m lerobot_ilsrd.bench [SECTION ...]` runs some sections only (default: all).
+`python -m lerobot_ilsrd.workflows.perf [SECTION ...]` runs some sections only (default: all).
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def bench_env() -> dict[str, tuple[float, str]]:
 def _policy_config(preset: str):
     from lerobot.configs import FeatureType, PolicyFeature
 
-    from lerobot_ilsrd.configuration_ilsrd import ILSRDConfig
+    from lerobot_ilsrd.policies.ilsrd.configuration_ilsrd import ILSRDConfig
     from lerobot_ilsrd.presets import preset_path
 
     preset_json = json.loads(preset_path(f"ilsrd_{preset}").read_text())
@@ -79,7 +79,7 @@ def policy_train_worker(preset: str, batch: int, steps: int) -> dict:
     """Model update time of `steps` AdamW steps on synthetic batches (data loading excluded)."""
     import torch
 
-    from lerobot_ilsrd.modeling_ilsrd import ILSRDPolicy
+    from lerobot_ilsrd.policies.ilsrd.modeling_ilsrd import ILSRDPolicy
 
     torch.set_num_threads(1)
     cfg = _policy_config(preset)
@@ -120,7 +120,7 @@ def bench_policy() -> dict[str, tuple[float, str]]:
     is a GPU job), each in a fresh process so that peak memory is its own."""
     out = {}
     for preset, batch, steps in (("cpu", 64, 10), ("paper", 32, 3)):
-        proc = subprocess.run([sys.executable, "-m", "lerobot_ilsrd.bench", "--worker", preset, str(batch), str(steps)],
+        proc = subprocess.run([sys.executable, "-m", "lerobot_ilsrd.workflows.perf", "--worker", preset, str(batch), str(steps)],
                               capture_output=True, text=True, check=True)
         res = json.loads(proc.stdout.strip().splitlines()[-1])
         tag = f"ilsrd_{preset}_batch{batch}"

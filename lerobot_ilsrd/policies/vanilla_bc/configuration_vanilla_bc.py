@@ -7,10 +7,10 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 
-from .envs import checks
-from .envs.checks import ConfigFieldError
-from .envs.task import TASK
-from .policy_common import ACTION_LOSSES, adamw_preset, validate_plant_fields, validate_state_action_features
+from ...envs import checks
+from ...envs.checks import ConfigFieldError
+from ...envs.task import TASK
+from ..common import ACTION_LOSSES, adamw_preset, validate_plant_fields, validate_state_action_features
 
 ACTIVATIONS = ("relu", "gelu")
 

@@ -1,6 +1,6 @@
 """`make demo-seeds`: the demo once per training seed, and the rates and times side by side.
 
-Runs ``python -m lerobot_ilsrd.demo --seed S --output-dir <output-dir>/seed_S`` for each seed,
+Runs ``python -m lerobot_ilsrd.workflows.demo --seed S --output-dir <output-dir>/seed_S`` for each seed,
 one after the other (each resumable, as the demo is), passing every other flag on to the demo,
 then writes ``<output-dir>/summary.md``: per seed, the test-seed docking rate under lerobot-eval
 and ilsrd-benchmark (final state, 95 % Wilson interval), the last DAgger round's validation
@@ -16,8 +16,8 @@ import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .dataset_tools.provenance import write_atomic
-from .envs.metrics import wilson_interval
+from ..dataset_tools.provenance import write_atomic
+from ..envs.metrics import wilson_interval
 
 
 def seed_row(out: Path, seed: int) -> str:
@@ -39,7 +39,7 @@ def seed_row(out: Path, seed: int) -> str:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="reproduce", description=__doc__.split("\n\n")[0],
-                                epilog="Other flags are passed to the demo (see python -m lerobot_ilsrd.demo --help).")
+                                epilog="Other flags are passed to the demo (see python -m lerobot_ilsrd.workflows.demo --help).")
     p.add_argument("--seeds", type=int, nargs="+", default=[1000, 2000, 3000], help="training seeds")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo_seeds"))
     args, demo_flags = p.parse_known_args(argv)
@@ -49,7 +49,7 @@ def main(argv=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     for seed in args.seeds:
         print(f"\n=== training seed {seed} ===", flush=True)
-        cmd = [sys.executable, "-m", "lerobot_ilsrd.demo", "--seed", str(seed), "--output-dir",
+        cmd = [sys.executable, "-m", "lerobot_ilsrd.workflows.demo", "--seed", str(seed), "--output-dir",
                str(out / f"seed_{seed}"), *demo_flags]
         if status := subprocess.call(cmd):
             sys.exit(f"reproduce: the demo for seed {seed} failed (status {status}); rerun to resume")

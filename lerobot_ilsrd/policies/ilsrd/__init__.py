@@ -1,0 +1,1 @@
+"""`ilsrd`: IL-SRD (anchored decoder target, temporal aggregation) on LeRobot ACT's layers."""

@@ -1,0 +1,1 @@
+"""`vanilla_bc`: the paper's 5-layer MLP baseline."""
