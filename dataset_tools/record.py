@@ -48,6 +48,7 @@ from ..envs import dynamics as dyn
 from . import seeds
 from ..envs import metrics
 from ..envs.docking_env import TASK_DESCRIPTION
+from ..envs.rollout import rollout
 from ..envs.task import EPISODE_STEPS, GYM_ID, TASK
 from .provenance import CorruptFileError, read_jsonl, settings_digest
 
@@ -219,37 +220,47 @@ def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: P
     return metas
 
 
+class _ExecutionNoise:
+    """The expert with Gaussian noise on the executed action (std per thrust / torque axis);
+    `label` keeps what the expert asked for, which is what the dataset records."""
+
+    def __init__(self, expert, noise_std, rng: np.random.Generator):
+        self.expert, self.noise, self.rng = expert, np.repeat(np.asarray(noise_std, dtype=float), 3), rng
+        self.label = None
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def act(self, observed_state: np.ndarray) -> np.ndarray:
+        self.label = self.expert.act(observed_state)
+        return self.label + self.noise * self.rng.standard_normal(6) if self.noise.any() else self.label
+
+
 def _record_episode(ds, env, expert, job: EpisodeJob, settings: RecordingSettings, position: int) -> dict:
-    """Run the expert for one episode, adding its frames to `ds`; returns the episode's metadata."""
+    """Run the expert for one episode (`envs.rollout`), adding its frames to `ds`; returns the
+    episode's metadata."""
     from tqdm import tqdm
 
-    rng = np.random.default_rng([job.seed, 1])  # executed-action noise, independent of the env's stream
-    noise = np.repeat(np.asarray(settings.action_noise_std, dtype=float), 3)
-    options = None if job.initial_state is None else {"initial_state": np.asarray(job.initial_state)}
-    obs, info = env.reset(seed=job.seed, options=options)
-    expert.reset()
+    # executed-action noise from its own stream, independent of the env's
+    controller = _ExecutionNoise(expert, settings.action_noise_std, np.random.default_rng([job.seed, 1]))
     base = env.unwrapped
-    states, actions = [base.state], []
     steps = settings.episode_steps if job.steps is None else job.steps
-    for _ in tqdm(range(steps), desc=job.key, unit="step", leave=False,
-                  position=position, mininterval=1.0, disable=None):
-        label = expert.act(obs["agent_pos"])
-        executed = label + noise * rng.standard_normal(6) if noise.any() else label
-        next_obs, reward, terminated, truncated, info = env.step(executed)
-        done = terminated or truncated
-        ds.add_frame({"observation.state": obs["agent_pos"],
-                      "action": np.clip(label, base.action_low, base.action_high).astype(np.float32),
-                      "next.reward": np.array([reward], np.float32), "next.done": np.array([done]),
+    bar = tqdm(total=steps, desc=job.key, unit="step", leave=False, position=position, mininterval=1.0, disable=None)
+
+    def write_frame(i, observation, action, reward, terminated, truncated, info) -> None:
+        ds.add_frame({"observation.state": observation,
+                      "action": np.clip(controller.label, base.action_low, base.action_high).astype(np.float32),
+                      "next.reward": np.array([reward], np.float32), "next.done": np.array([terminated or truncated]),
                       "task": TASK_DESCRIPTION})
-        states.append(base.state)
-        actions.append(info["applied_action"])
-        obs = next_obs
-        if done:
-            break
+        bar.update()
+
+    options = None if job.initial_state is None else {"initial_state": np.asarray(job.initial_state)}
+    traj = rollout(env, controller, seed=job.seed, options=options, max_steps=steps, on_step=write_frame)
+    bar.close()
     ds.save_episode()
-    m = metrics.episode_metrics(np.asarray(states), np.asarray(actions), metrics.DockingTask.from_env(env))
-    return {"key": job.key, "seed": job.seed, "length": len(actions), "initial_state": states[0].tolist(),
-            "status": info["status"], "docked": m["success"], "dock_step": m["dock_step"], "cs": m["cs"],
+    m = metrics.episode_metrics(traj.states, traj.actions, metrics.DockingTask.from_env(env))
+    return {"key": job.key, "seed": job.seed, "length": len(traj.actions), "initial_state": traj.states[0].tolist(),
+            "status": traj.status, "docked": m["success"], "dock_step": m["dock_step"], "cs": m["cs"],
             "sec": m["sec"], "ttp": m["ttp"], "trp": m["trp"], "esr": m["esr"],
             "solver_failures": int(getattr(expert, "solver_failures", 0))}
 

@@ -1,4 +1,4 @@
-"""The closed-loop rollout shared by the recorder, the benchmark and the tests."""
+"""The closed-loop episode loop shared by the recorder, DAgger, the benchmark and the tests."""
 
 from __future__ import annotations
 
@@ -42,29 +42,39 @@ def _docked_step(info: dict) -> int | None:
     return None if info["docked_step"] < 0 else int(info["docked_step"])
 
 
+class StepHook(Protocol):
+    """Called after each step of env `i`: the observation the action was chosen from, the
+    controller's action, and what `env.step` returned."""
+
+    def __call__(self, i: int, observation: np.ndarray, action: np.ndarray, reward: float, terminated: bool,
+                 truncated: bool, info: dict) -> None: ...
+
+
+class _OneEnv:
+    """A `Controller` as a `BatchController` over a batch of one env."""
+
+    def __init__(self, controller: Controller):
+        self.controller = controller
+
+    def reset(self) -> None:
+        self.controller.reset()
+
+    def act_batch(self, observed_states: np.ndarray) -> np.ndarray:
+        return np.asarray(self.controller.act(observed_states[0].copy()))[None]  # a row it may keep
+
+
 def rollout(env: gym.Env, controller: Controller, seed: int | None = None, options: dict | None = None,
-            max_steps: int | None = None) -> Trajectory:
-    """Run `controller` in `env` from `reset(seed, options)` until the episode ends."""
-    obs, info = env.reset(seed=seed, options=options)
-    controller.reset()
-    base = env.unwrapped
-    states, observations, actions, rewards = [base.state], [obs["agent_pos"]], [], []
-    horizon = max_steps if max_steps is not None else (env.spec.max_episode_steps if env.spec else None)
-    done = False
-    while not done and (horizon is None or len(actions) < horizon):
-        obs, reward, terminated, truncated, info = env.step(controller.act(obs["agent_pos"]))
-        states.append(base.state)
-        observations.append(obs["agent_pos"])
-        actions.append(info["applied_action"])
-        rewards.append(reward)
-        done = terminated or truncated
-    return Trajectory(np.asarray(states), np.asarray(observations), np.asarray(actions).reshape(-1, 6),
-                      np.asarray(rewards), info["status"], _docked_step(info))
+            max_steps: int | None = None, on_step: StepHook | None = None) -> Trajectory:
+    """Run `controller` in `env` from `reset(seed, options)` until the episode ends (the batch
+    loop below with one env)."""
+    return rollout_batch([env], _OneEnv(controller), [{"seed": seed, "options": options}], max_steps, on_step)[0]
 
 
 def rollout_batch(envs: list[gym.Env], controller: BatchController, starts: list[dict],
-                  max_steps: int | None = None) -> list[Trajectory]:
-    """Run one episode in each env together; `starts[i]` holds `reset` kwargs (seed, options).
+                  max_steps: int | None = None, on_step: StepHook | None = None) -> list[Trajectory]:
+    """Run one episode in each env together; `starts[i]` holds `reset` kwargs (seed, options);
+    `on_step` sees every step of every env (the recorder writes its frames there). The one
+    closed-loop episode loop of the recorder, DAgger and the benchmark.
 
     An env whose episode ended is no longer stepped; its row keeps its last observation so
     the batch keeps its shape (its actions are discarded)."""
@@ -79,6 +89,8 @@ def rollout_batch(envs: list[gym.Env], controller: BatchController, starts: list
         actions = controller.act_batch(obs)
         for i in np.flatnonzero(live):
             o, reward, terminated, truncated, info = envs[i].step(actions[i])
+            if on_step is not None:
+                on_step(i, obs[i].copy(), actions[i], reward, terminated, truncated, info)
             states, observations, applied, rewards, _ = logs[i]
             states.append(envs[i].unwrapped.state)
             observations.append(o["agent_pos"])
