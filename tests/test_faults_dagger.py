@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from lerobot_ilsrd import dagger
+from lerobot_ilsrd.workflows import dagger
 from lerobot_ilsrd.dataset_tools import record as rec
 from lerobot_ilsrd.dataset_tools.provenance import checkpoint_digest
 

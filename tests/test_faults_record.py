@@ -200,7 +200,9 @@ def test_a_part_recorded_with_other_settings_is_refused(tmp_path):
     assert stale.is_dir()  # refused, not deleted
     shutil.rmtree(stale)
     assert rec.record(REPO, root, 2, 0, SETTINGS, resume=True) == 2
-    digest = settings_digest(asdict(SETTINGS))
+    # the key of settings without target coverage is the one parts had before that field existed
+    digest = settings_digest({k: v for k, v in asdict(SETTINGS).items() if k != "target_coverage"})
+    assert SETTINGS.digest == digest
     assert all(m["length"] == STEPS and m["settings_digest"] == digest for m in rec.recorded_episodes(root))
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -153,20 +154,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
     p.add_argument("--expert", choices=EXPERTS, default="mpc")
-    p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
-    p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
+    p.add_argument("--episodes", type=int, default=50, help="MPC demonstrations from the paper's starts")
+    p.add_argument("--coverage-episodes", type=int, default=800, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--coverage-steps", type=int, default=300)
     p.add_argument("--target-coverage", type=float, default=0.0,
                    help="fraction of coverage episodes starting near the port, nearly still (ilsrd-record)")
-    p.add_argument("--ilsrd-steps", type=int, default=3000)
+    p.add_argument("--ilsrd-steps", type=int, default=8000)
     p.add_argument("--bc-steps", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=None, help="override the presets' batch size")
-    p.add_argument("--dagger-rounds", type=int, default=3)
-    p.add_argument("--dagger-rollouts", type=int, default=10)
-    p.add_argument("--label-every", type=int, default=50)
+    p.add_argument("--dagger-rounds", type=int, default=1)
+    p.add_argument("--dagger-rollouts", type=int, default=20)
+    p.add_argument("--label-every", type=int, default=25)
     p.add_argument("--segment-steps", type=int, default=100)
-    p.add_argument("--dagger-train-steps", type=int, default=1200)
+    p.add_argument("--dagger-train-steps", type=int, default=2500)
     p.add_argument("--dagger-decay-lr", type=float, default=1e-5,
                    help="DAgger fine-tunes decay the learning rate along a cosine to this (ilsrd-dagger --decay-lr)")
     p.add_argument("--validation-episodes", type=int, default=20, help="DAgger's per-round score")
@@ -184,6 +185,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in ("seed", "episodes", "coverage_episodes", "num_workers"):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if not 0 <= args.target_coverage <= 1:  # also refuses nan
+        p.error(f"--target-coverage must be in [0, 1], got {args.target_coverage}")
+    if not (math.isfinite(args.dagger_decay_lr) and args.dagger_decay_lr >= 0):
+        p.error(f"--dagger-decay-lr must be finite and >= 0, got {args.dagger_decay_lr}")
     if args.batch_size is not None and args.batch_size < 1:
         p.error(f"--batch-size must be >= 1, got {args.batch_size}")
     try:
@@ -220,7 +225,7 @@ def main(argv=None) -> None:
         "--rollouts", args.dagger_rollouts, "--rollout-steps", steps, "--label-every", args.label_every,
         "--segment-steps", args.segment_steps, "--train-steps", args.dagger_train_steps,
         "--batch-size", args.batch_size or 64, "--eval-episodes", args.validation_episodes, "--eval-steps", steps,
-        *(["--decay-lr", args.dagger_decay_lr] if args.dagger_decay_lr is not None else []),
+        "--decay-lr", args.dagger_decay_lr,
         "--workers", args.workers, "--num-workers", args.num_workers))
     ilsrd, bc = final_ilsrd(out), out / "train_vanilla_bc" / FINAL_CHECKPOINT
     stages.run("lerobot_eval", command(
