@@ -163,7 +163,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--ilsrd-steps", type=int, default=8000)
     p.add_argument("--bc-steps", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=None, help="override the presets' batch size")
-    p.add_argument("--dagger-rounds", type=int, default=1)
+    p.add_argument("--dagger-rounds", type=int, default=2)
     p.add_argument("--dagger-rollouts", type=int, default=20)
     p.add_argument("--label-every", type=int, default=25)
     p.add_argument("--segment-steps", type=int, default=100)
