@@ -190,8 +190,7 @@ class SpacecraftDockingEnv(gym.Env):
         self._unsafe_steps = 0
         self._docked_step: int | None = None
         self._terminal_status: str | None = None
-        self._positions = [state[:3].copy()]
-        self._quaternions = [state[6:10].copy()]
+        self._positions = [state[:3].copy()]  # the path, for render()
         self._evaluate(state)
         info = self._info("docked" if self._docked else "running")
         return self._observe(state), info
@@ -208,7 +207,6 @@ class SpacecraftDockingEnv(gym.Env):
         self._steps += 1
         if self.render_mode is not None:
             self._positions.append(state[:3].copy())
-            self._quaternions.append(state[6:10].copy())
         reward = self._evaluate(state)
         self._collided = self._collided or self._segment_enters_keep_out(previous, state)
         if self._unsafe:
@@ -330,7 +328,7 @@ class SpacecraftDockingEnv(gym.Env):
             from .render import ApproachRenderer
 
             self._renderer = ApproachRenderer(self.target_position, self.keep_out_radius, self.render_size)
-        return self._renderer.draw(np.asarray(self._positions), np.asarray(self._quaternions), self._steps * self.dt)
+        return self._renderer.draw(self._positions, self._state[6:10], self._steps * self.dt)
 
     def close(self):
         if self._renderer is not None:

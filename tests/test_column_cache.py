@@ -15,7 +15,7 @@ from conftest import ENV, REPO
 def _items(root, reader_class, patched: bool):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    saved = reader_class._query_hf_dataset, vars(reader_class).get("__reduce_ex__")
+    saved = _saved(reader_class)
     try:
         if patched:
             column_cache.install(reader_class)
@@ -27,12 +27,16 @@ def _items(root, reader_class, patched: bool):
         _uninstall(reader_class, saved)
 
 
+def _saved(reader_class):
+    return reader_class._query_hf_dataset, reader_class.get_item, vars(reader_class).get("__reduce_ex__")
+
+
 def _uninstall(reader_class, saved):
-    reader_class._query_hf_dataset = saved[0]
-    if saved[1] is None:
+    reader_class._query_hf_dataset, reader_class.get_item = saved[:2]
+    if saved[2] is None:
         vars(reader_class).get("__reduce_ex__") and delattr(reader_class, "__reduce_ex__")
     else:
-        reader_class.__reduce_ex__ = saved[1]
+        reader_class.__reduce_ex__ = saved[2]
 
 
 def test_items_equal_lerobots_own(tiny_dataset):
@@ -40,11 +44,25 @@ def test_items_equal_lerobots_own(tiny_dataset):
 
     plain, fast = _items(tiny_dataset, DatasetReader, False), _items(tiny_dataset, DatasetReader, True)
     assert len(plain) == len(fast)
-    for a, b in zip(plain, fast):
-        assert a.keys() == b.keys()
-        for key in ("action", "observation.state", "action_is_pad", "observation.state_is_pad"):
-            assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
+    for a, b in zip(plain, fast):  # every key of the item: the frame's row, the chunks, the masks, the task
+        assert list(a) == list(b)
+        for key, x in a.items():
+            if isinstance(x, torch.Tensor):
+                assert x.dtype == b[key].dtype and x.shape == b[key].shape and torch.equal(x, b[key]), key
+            else:
+                assert x == b[key], key
     assert any(item["action_is_pad"].any() for item in fast)  # the episode-end padding is exercised
+
+
+def test_items_come_from_the_cache_after_the_checked_ones(tiny_dataset, monkeypatch):
+    """Past the first VERIFY_ITEMS items, LeRobot's own get_item is not called at all."""
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    calls = []
+    original = DatasetReader.get_item
+    monkeypatch.setattr(DatasetReader, "get_item", lambda self, idx: calls.append(idx) or original(self, idx))
+    items = _items(tiny_dataset, DatasetReader, True)
+    assert len(items) > column_cache.VERIFY_ITEMS and len(calls) == column_cache.VERIFY_ITEMS
 
 
 def test_mismatch_falls_back_to_lerobot(tiny_dataset, monkeypatch):
@@ -76,7 +94,7 @@ def test_spawned_worker_gets_the_cache(tiny_dataset, tmp_path):
     from lerobot.datasets.dataset_reader import DatasetReader
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    saved = DatasetReader._query_hf_dataset, vars(DatasetReader).get("__reduce_ex__")
+    saved = _saved(DatasetReader)
     try:
         column_cache.install(DatasetReader)
         ds = LeRobotDataset(REPO, root=tiny_dataset, delta_timestamps={"action": [0.0, 0.2, 0.4]})

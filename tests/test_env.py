@@ -198,6 +198,22 @@ def test_render_draws_a_frame():
     env.close()
 
 
+def test_incremental_frames_equal_frames_drawn_from_scratch():
+    """The renderer's cached path layer gives the frame a fresh renderer draws from the whole path,
+    through a zoom-out (the deputy leaves the view's extent) and a new, shorter episode."""
+    from lerobot_ilsrd.envs.render import ApproachRenderer
+
+    rng = np.random.default_rng(0)
+    paths = [np.cumsum(rng.normal(0, 0.5, (60, 3)), axis=0) + 5.0, rng.normal(0, 2.0, (12, 3))]
+    paths[0][40:] *= 4.0  # the view's scale changes mid-episode
+    cached = ApproachRenderer(np.array([0.5, 1.26, 0.5]), 2.0, size_px=128)
+    q = np.array([0.9, 0.1, -0.3, 0.3]) / np.linalg.norm([0.9, 0.1, -0.3, 0.3])
+    for path in paths:
+        for t in range(1, len(path) + 1):
+            fresh = ApproachRenderer(np.array([0.5, 1.26, 0.5]), 2.0, size_px=128)
+            assert np.array_equal(cached.draw(list(path[:t]), q, 0.1 * t), fresh.draw(list(path[:t]), q, 0.1 * t)), t
+
+
 def test_lerobot_env_config_builds_and_steps_a_vector_env():
     from lerobot.envs.configs import EnvConfig
     from lerobot.envs.factory import make_env_config

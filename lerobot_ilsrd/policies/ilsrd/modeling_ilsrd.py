@@ -249,7 +249,8 @@ class ILSRDPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Dense chunk (B, horizon, D) of normalised actions (or states, for state targets)."""
-        self.eval()
+        if self.training:  # eval() walks every module: a fifth of a batched step's cost
+            self.eval()
         state = batch[OBS_STATE]
         chunk = self.model(state, self._unnorm_state(state))[0]
         if self.config.prediction == "state":
@@ -260,7 +261,8 @@ class ILSRDPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Normalised action (B, 6) for the current step (de-normalised and clipped by the
         post-processor)."""
-        self.eval()
+        if self.training:  # eval() walks every module: a fifth of a batched step's cost
+            self.eval()
         self._step += 1
         if self.ensembler is not None:
             x = self.ensembler.update(self.predict_action_chunk(batch))

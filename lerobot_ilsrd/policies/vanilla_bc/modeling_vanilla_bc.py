@@ -50,7 +50,8 @@ class VanillaBCPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Normalised action of the current step as a chunk of one, (B, 1, 6)."""
-        self.eval()
+        if self.training:  # eval() walks every module: a fifth of a batched step's cost
+            self.eval()
         return self.mlp(batch[OBS_STATE]).unsqueeze(1)
 
     @torch.no_grad()
