@@ -91,16 +91,18 @@ def test_a_checkpoint_of_another_policy_type_is_refused(checkpoint, tmp_path):
 
 @pytest.fixture
 def rl_checkpoints(tmp_path):
-    """Tiny real checkpoints: a stable-baselines3 SAC archive and an rl.d4pg torch file."""
+    """Tiny real checkpoints: stable-baselines3 archives of SAC and of rl.d4pg's D4PG."""
     import gymnasium as gym
     from stable_baselines3 import SAC
 
-    from lerobot_ilsrd.envs.dynamics import STATE_DIM
     from lerobot_ilsrd.rl import d4pg
 
-    sac, d4pg_file = tmp_path / "sac.zip", tmp_path / "d4pg.pt"
+    sac, d4pg_file = tmp_path / "sac.zip", tmp_path / "d4pg.zip"
     SAC("MlpPolicy", gym.make("Pendulum-v1"), buffer_size=10, policy_kwargs={"net_arch": [4]}).save(sac)
-    d4pg._save(d4pg_file, d4pg.D4PG(d4pg.D4PGConfig(1, hidden=(4,), num_atoms=3), STATE_DIM), 0, {})
+    model = d4pg.D4PG("MlpPolicy", gym.make("Pendulum-v1"), buffer_size=10,
+                      policy_kwargs={"net_arch": [4], "num_atoms": 3})
+    model.ilsrd_meta = {"algo": "d4pg"}
+    model.save(d4pg_file)
     return sac, d4pg_file
 
 

@@ -27,8 +27,9 @@ class ControllerSpec:
 
 def checkpoint_type(path: Path) -> str:
     """What a checkpoint declares itself to be: a LeRobot `pretrained_model` folder's config
-    "type" (e.g. "ilsrd", "vanilla_bc"), "sac" for a stable-baselines3 SAC archive (`.zip`),
-    "d4pg" for `rl.d4pg`'s torch file (`.pt`). Raises ValueError for anything else."""
+    "type" (e.g. "ilsrd", "vanilla_bc"); for a stable-baselines3 archive (`.zip`) of `rl`, the
+    algorithm in its `ilsrd_meta` ("sac", "d4pg"), or "sac" for any SAC archive without one.
+    Raises ValueError for anything else, e.g. a D4PG `.pt` of the former hand-written trainer."""
     path = Path(path)
     if path.is_dir():
         config = path / "config.json"
@@ -43,7 +44,11 @@ def checkpoint_type(path: Path) -> str:
     with zipfile.ZipFile(path) as archive:
         if "_stable_baselines3_version" in archive.namelist():
             data = json.loads(archive.read("data"))
-            # SAC is the only stable-baselines3 algorithm with an entropy coefficient.
+            meta = data.get("ilsrd_meta")
+            if isinstance(meta, dict) and "algo" in meta:
+                return str(meta["algo"])
+            # SAC archives from before `ilsrd_meta["algo"]`: SAC is the only stable-baselines3
+            # algorithm with an entropy coefficient.
             return "sac" if "ent_coef" in data else f"stable-baselines3 {data['policy_class'].get('__module__')}"
     import torch
 
@@ -52,8 +57,10 @@ def checkpoint_type(path: Path) -> str:
     except Exception as e:  # torch raises several types for files it cannot read
         raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from None
     if isinstance(ckpt, dict) and {"config", "meta", "agent"} <= set(ckpt) and "actor" in ckpt["agent"]:
-        return "d4pg"
-    raise ValueError(f"{path} is a torch file but not a D4PG checkpoint (no config/meta/agent.actor)")
+        raise ValueError(f"{path} is a D4PG checkpoint of the former hand-written trainer (.pt), which can no longer "
+                         "be loaded: retrain with `ilsrd-train-rl --algo d4pg` (it writes a stable-baselines3 "
+                         "final_model.zip)")
+    raise ValueError(f"{path} is a torch file, not a SAC/D4PG checkpoint (a stable-baselines3 .zip)")
 
 
 def _mpc(env, checkpoint):
@@ -80,14 +87,8 @@ def _lerobot_policy(env, checkpoint):
     return PolicyController(checkpoint)
 
 
-def _sac(env, checkpoint):
-    from ..rl.sac import load_controller
-
-    return load_controller(checkpoint)
-
-
-def _d4pg(env, checkpoint):
-    from ..rl.d4pg import load_controller
+def _rl(env, checkpoint):
+    from ..rl import load_controller
 
     return load_controller(checkpoint)
 
@@ -98,8 +99,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "pd": ControllerSpec(_pd, "PD"),
     "bc": ControllerSpec(_lerobot_policy, "Vanilla BC", "vanilla_bc"),
     "ilsrd": ControllerSpec(_lerobot_policy, "IL-SRD", "ilsrd"),
-    "sac": ControllerSpec(_sac, "SAC", "sac"),
-    "d4pg": ControllerSpec(_d4pg, "D4PG", "d4pg"),
+    "sac": ControllerSpec(_rl, "SAC", "sac"),
+    "d4pg": ControllerSpec(_rl, "D4PG", "d4pg"),
 }
 
 

@@ -1,79 +1,93 @@
-"""D4PG baseline (Barth-Maron et al. 2018), compact, on torch.
+"""D4PG baseline (Barth-Maron et al. 2018) as a stable-baselines3 algorithm.
 
-No maintained PyTorch library ships D4PG (stable-baselines3, skrl and tianshou have DDPG/TD3
-but no distributional critic), so it is written here:
+`D4PG` is SB3's `TD3` with policy_delay 1, no target policy smoothing and, in place of the twin
+Q-critics, one categorical critic (`CategoricalCritic`):
 
-* deterministic actor a = tanh(μ(o)) in the rescaled action box [−1, 1]⁶;
-* categorical critic Z(o, a): softmax over `num_atoms` atoms on a fixed support
-  [v_min, v_max], trained by cross-entropy to the C51 projection (`categorical_projection`) of
-  the n-step target  R⁽ⁿ⁾ + γⁿ Z'(o', μ'(o'));
-* actor loss −E[Z(o, μ(o))]; target networks by Polyak averaging;
-* several actors: `num_envs` envs in one gymnasium `SyncVectorEnv` (one process), each adding
-  Gaussian exploration noise, feeding one uniform replay buffer (no prioritisation).
+* deterministic actor a = tanh(μ(o)) in the rescaled action box [−1, 1]⁶ (TD3's actor);
+* Z(o, a): softmax over `num_atoms` atoms on the fixed support [v_min, v_max], trained by
+  cross-entropy to the C51 projection (`categorical_projection`) of the n-step target
+  R⁽ⁿ⁾ + γᵏ Z'(o', μ'(o')) from SB3's `NStepReplayBuffer`;
+* actor loss −E[Z(o, μ(o))]; target networks by SB3's Polyak update;
+* several actors: `num_envs` envs in one SB3 `DummyVecEnv`, each adding Gaussian exploration
+  noise (`NormalActionNoise`), feeding one uniform replay buffer (no prioritisation).
 
 Returns are in `wrappers.REWARD_SCALE` units: the per-step reward is ≈ −1 at 100 m and at
 most ≈ −2.4 before the env declares divergence (200 m, 9 m/s, 20 rad/s), so with γ = 0.99 a
 state's return lies in about [−240, 0]; the default support [−250, 0] covers it. A terminated
 episode (crash, divergence) bootstraps zero; a truncated one bootstraps from its last
-observation.
+observation after k ≤ n steps, with γᵏ. Training, checkpoints and loading are `algos'`
+(shared with SAC).
 """
 
 from __future__ import annotations
 
-import json
-from collections import deque
-from dataclasses import asdict, dataclass
-from pathlib import Path
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
-import gymnasium as gym
 import numpy as np
-import torch
+import torch as th
+from stable_baselines3 import TD3
+from stable_baselines3.common.buffers import NStepReplayBuffer
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.policies import BaseModel, BasePolicy
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.torch_layers import create_mlp
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.utils import polyak_update, update_learning_rate
+from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
-from tqdm import tqdm
 
-from .wrappers import STATE_DIM, ActorController, EpisodeLog, action_limits, make_env
-
-ACTION_DIM = 6
-CHECKPOINT_GLOB = "d4pg_*.pt"
-REPLAY_BUFFER = "replay_buffer.npz"
-FINAL = "final_model.pt"
-LOG_EVERY = 1_000  # env steps between rows of losses.csv
+from ..envs import checks
+from ..envs.dynamics import ACTION_DIM
+from .config import OffPolicyConfig
 
 
 @dataclass
-class D4PGConfig:
-    """Training settings. Steps count env transitions over all actors; every vector step (one
-    transition per actor) is followed by `gradient_steps` updates."""
+class D4PGConfig(OffPolicyConfig):
+    """`OffPolicyConfig` plus D4PG's own settings; four actors by default."""
 
-    total_steps: int
     num_envs: int = 4
-    n_step: int = 5
-    gamma: float = 0.99
+    n_step: int = 5  # return horizon of the critic's target (env steps)
     v_min: float = -250.0  # support of the return distribution, REWARD_SCALE units
     v_max: float = 0.0
     num_atoms: int = 101
-    hidden: tuple[int, ...] = (256, 256)
+    hidden: tuple[int, ...] = (256, 256)  # hidden widths of the actor and of the critic
     actor_lr: float = 1e-4
     critic_lr: float = 3e-4
-    batch_size: int = 256
-    buffer_size: int = 300_000
-    learning_starts: int = 5_000  # uniform random actions before the first update
-    gradient_steps: int = 1
-    tau: float = 0.005
-    exploration_std: float = 0.2  # Gaussian noise std in the rescaled action units
-    max_episode_steps: int = 1000  # training horizon (the env's own is 2,500); truncation bootstraps
-    checkpoint_every: int = 25_000
+    exploration_std: float = 0.2  # Gaussian noise std in the rescaled action units ([−1, 1])
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        checks.integer(self._field("n_step"), self.n_step, minimum=1)
+        checks.integer(self._field("num_atoms"), self.num_atoms, minimum=2)
+        checks.number(self._field("v_min"), self.v_min)
+        checks.number(self._field("v_max"), self.v_max, minimum=self.v_min, strict=True)
+        for name in ("actor_lr", "critic_lr"):
+            checks.positive(self._field(name), getattr(self, name))
+        checks.number(self._field("exploration_std"), self.exploration_std, minimum=0.0)
+        self._check_widths("hidden")
+
+    def sb3_kwargs(self) -> dict:
+        noise = None if self.exploration_std == 0 else NormalActionNoise(
+            np.zeros(ACTION_DIM), np.full(ACTION_DIM, self.exploration_std))
+        # SB3's `n_steps=` argument builds the same buffer, but then every load warns that it is ignored.
+        return {**super().sb3_kwargs(), "learning_rate": self.critic_lr, "actor_learning_rate": self.actor_lr,
+                "replay_buffer_class": NStepReplayBuffer,
+                "replay_buffer_kwargs": {"n_steps": self.n_step, "gamma": self.gamma}, "action_noise": noise,
+                "policy_kwargs": {"net_arch": list(self.hidden), "num_atoms": self.num_atoms, "v_min": self.v_min,
+                                  "v_max": self.v_max}}
 
 
-PRESETS = {  # measured on one shared core: ~170 env steps/s, i.e. ~20 min (cpu) and ~3.5 h (long)
+PRESETS = {  # the former hand-written trainer ran ~170 env steps/s on one shared core, i.e. ~20 min (cpu)
+    # and ~3.5 h (long); not yet timed on SB3
     "cpu": D4PGConfig(total_steps=200_000, buffer_size=200_000, gradient_steps=2),
     "long": D4PGConfig(total_steps=2_000_000, num_envs=8, buffer_size=1_000_000, gradient_steps=4,
                        max_episode_steps=2500, checkpoint_every=100_000),
 }
 
 
-def categorical_projection(probs: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor,
-                           support: torch.Tensor) -> torch.Tensor:
+def categorical_projection(probs: th.Tensor, rewards: th.Tensor, discounts: th.Tensor,
+                           support: th.Tensor) -> th.Tensor:
     """Project the distribution of r + d·Z, Z having `probs` (B, N) on `support` (N,) evenly
     spaced, back onto `support` (C51): each shifted atom r + d·z_j, clipped to [z_0, z_{N−1}],
     splits its mass between its two neighbouring atoms in proportion to closeness. `rewards`
@@ -87,242 +101,106 @@ def categorical_projection(probs: torch.Tensor, rewards: torch.Tensor, discounts
     upper_weight = b - lower  # 0 when b falls on an atom: all mass stays there
     lower = lower.long()
     upper = (lower + 1).clamp(max=n - 1)
-    out = torch.zeros_like(probs)
+    out = th.zeros_like(probs)
     out.scatter_add_(1, lower, probs * (1 - upper_weight))
     out.scatter_add_(1, upper, probs * upper_weight)
     return out
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-        layers.append(nn.Linear(a, b))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
+class CategoricalCritic(BaseModel):
+    """(observation, action) → logits (B, num_atoms) of the return distribution on `support`:
+    `num_atoms` evenly spaced returns from v_min to v_max (REWARD_SCALE units)."""
+
+    def __init__(self, observation_space, action_space, net_arch: list[int], features_extractor: nn.Module,
+                 features_dim: int, num_atoms: int, v_min: float, v_max: float,
+                 activation_fn: type[nn.Module] = nn.ReLU, normalize_images: bool = True):
+        super().__init__(observation_space, action_space, features_extractor=features_extractor,
+                         normalize_images=normalize_images)
+        self.q_net = nn.Sequential(*create_mlp(features_dim + get_action_dim(action_space), num_atoms, net_arch,
+                                               activation_fn))
+        self.register_buffer("support", th.linspace(v_min, v_max, num_atoms), persistent=False)
+
+    def forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        features = self.extract_features(obs, self.features_extractor)
+        return self.q_net(th.cat([features, actions], dim=1))
 
 
-class Actor(nn.Module):
-    """Observation (scaled, 13) → action in [−1, 1]⁶."""
+class D4PGPolicy(TD3Policy):
+    """`TD3Policy` (actor tanh(μ(o)) and its target) with one `CategoricalCritic` and its target
+    in place of the twin Q-critics; `net_arch` sizes both."""
 
-    def __init__(self, obs_dim: int, hidden: tuple[int, ...]):
-        super().__init__()
-        self.net = _mlp([obs_dim, *hidden, ACTION_DIM])
+    critic: CategoricalCritic
+    critic_target: CategoricalCritic
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(obs))
+    def __init__(self, observation_space, action_space, lr_schedule, num_atoms: int = 101, v_min: float = -250.0,
+                 v_max: float = 0.0, **kwargs):
+        self.num_atoms, self.v_min, self.v_max = num_atoms, v_min, v_max  # before super(): its _build makes the critic
+        super().__init__(observation_space, action_space, lr_schedule, n_critics=1, **kwargs)
 
+    def make_critic(self, features_extractor=None) -> CategoricalCritic:
+        kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
+        del kwargs["n_critics"], kwargs["share_features_extractor"]
+        return CategoricalCritic(**kwargs, num_atoms=self.num_atoms, v_min=self.v_min, v_max=self.v_max).to(self.device)
 
-class Critic(nn.Module):
-    """(observation, action) → logits over the return atoms."""
-
-    def __init__(self, obs_dim: int, hidden: tuple[int, ...], num_atoms: int):
-        super().__init__()
-        self.net = _mlp([obs_dim + ACTION_DIM, *hidden, num_atoms])
-
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, action], dim=-1))
-
-
-class ReplayBuffer:
-    """Uniform FIFO buffer of n-step transitions (o, a, R⁽ⁿ⁾, discount γᵐ or 0, o')."""
-
-    def __init__(self, capacity: int, obs_dim: int):
-        self.capacity, self.size, self.pos = capacity, 0, 0
-        self.data = {"obs": np.zeros((capacity, obs_dim), np.float32),
-                     "action": np.zeros((capacity, ACTION_DIM), np.float32),
-                     "ret": np.zeros(capacity, np.float32), "discount": np.zeros(capacity, np.float32),
-                     "next_obs": np.zeros((capacity, obs_dim), np.float32)}
-
-    def add(self, obs, action, ret: float, discount: float, next_obs) -> None:
-        for key, value in zip(("obs", "action", "ret", "discount", "next_obs"), (obs, action, ret, discount, next_obs)):
-            self.data[key][self.pos] = value
-        self.pos = (self.pos + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
-
-    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
-        idx = rng.integers(0, self.size, batch_size)
-        return {k: torch.from_numpy(v[idx]) for k, v in self.data.items()}
-
-    def save(self, path: Path) -> None:
-        np.savez(path, pos=self.pos, size=self.size, **{k: v[:self.size] for k, v in self.data.items()})
-
-    def load(self, path: Path) -> None:
-        with np.load(path) as f:
-            self.size, self.pos = int(f["size"]), int(f["pos"])
-            for k, v in self.data.items():
-                v[:self.size] = f[k]
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        del data["n_critics"]
+        return {**data, "num_atoms": self.num_atoms, "v_min": self.v_min, "v_max": self.v_max}
 
 
-class NStepAccumulator:
-    """Per-actor window turning 1-step experience into n-step transitions for the buffer."""
+class D4PG(TD3):
+    """D4PG on SB3's off-policy machinery (see the module docstring). `learning_rate` is the
+    critic's (a float or an SB3 schedule), `actor_learning_rate` the actor's (constant); pass
+    `replay_buffer_class=NStepReplayBuffer` with `replay_buffer_kwargs={"n_steps": n, "gamma": γ}`
+    for the n-step return and `action_noise` for exploration. `train` logs
+    `train/critic_loss` (cross-entropy, nats) and `train/actor_loss` (−E[Z], REWARD_SCALE units)."""
 
-    def __init__(self, n: int, gamma: float, buffer: ReplayBuffer):
-        self.n, self.gamma, self.buffer = n, gamma, buffer
-        self.window: deque[tuple[np.ndarray, np.ndarray, float]] = deque()
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": D4PGPolicy}
+    policy: D4PGPolicy
+    critic: CategoricalCritic
+    critic_target: CategoricalCritic
 
-    def _emit(self, next_obs: np.ndarray, bootstrap: bool) -> None:
-        obs, action, _ = self.window[0]
-        ret = sum(self.gamma ** k * r for k, (_, _, r) in enumerate(self.window))
-        self.buffer.add(obs, action, ret, self.gamma ** len(self.window) if bootstrap else 0.0, next_obs)
-        self.window.popleft()
+    def __init__(self, policy, env, learning_rate=3e-4, actor_learning_rate: float = 1e-4, **kwargs):
+        super().__init__(policy, env, learning_rate, policy_delay=1, target_policy_noise=0.0, target_noise_clip=0.0,
+                         **kwargs)
+        self.actor_learning_rate = actor_learning_rate
 
-    def step(self, obs, action, reward: float, next_obs, terminated: bool, truncated: bool) -> None:
-        """`next_obs` is the observation after the step (the final one if the episode ended)."""
-        self.window.append((obs, action, reward))
-        if terminated or truncated:
-            while self.window:
-                self._emit(next_obs, bootstrap=not terminated)
-        elif len(self.window) == self.n:
-            self._emit(next_obs, bootstrap=True)
+    def target_distribution(self, data: ReplayBufferSamples) -> th.Tensor:
+        """The critic's target (B, num_atoms): the projection of R + d·Z'(o', μ'(o')), R the
+        sample's (n-step) discounted reward, d its bootstrap discount (γᵏ for k ≤ n steps to o';
+        γ from a 1-step buffer), 0 after a termination."""
+        discounts = data.discounts if data.discounts is not None else th.full_like(data.rewards, self.gamma)
+        with th.no_grad():
+            next_logits = self.critic_target(data.next_observations, self.actor_target(data.next_observations))
+            return categorical_projection(th.softmax(next_logits, -1), data.rewards.squeeze(1),
+                                          (discounts * (1 - data.dones)).squeeze(1), self.critic.support)
 
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        """`gradient_steps` × (critic step, actor step, Polyak update of both targets)."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.critic.optimizer)
+        update_learning_rate(self.actor.optimizer, self.actor_learning_rate)
+        critic_losses, actor_losses = [], []
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+            target = self.target_distribution(data)
+            logits = self.critic(data.observations, data.actions)
+            critic_loss = -(target * th.log_softmax(logits, -1)).sum(-1).mean()
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
 
-class D4PG:
-    """Networks, targets, optimisers and the update rule."""
+            probs = th.softmax(self.critic(data.observations, self.actor(data.observations)), -1)
+            actor_loss = -(probs @ self.critic.support).mean()
+            self.actor.optimizer.zero_grad()  # the critic's gradients from this loss are zeroed before its next step
+            actor_loss.backward()
+            self.actor.optimizer.step()
 
-    def __init__(self, cfg: D4PGConfig, obs_dim: int):
-        self.cfg = cfg
-        self.actor, self.critic = Actor(obs_dim, cfg.hidden), Critic(obs_dim, cfg.hidden, cfg.num_atoms)
-        self.actor_target, self.critic_target = Actor(obs_dim, cfg.hidden), Critic(obs_dim, cfg.hidden, cfg.num_atoms)
-        self.actor_target.load_state_dict(self.actor.state_dict())
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.support = torch.linspace(cfg.v_min, cfg.v_max, cfg.num_atoms)
-
-    def update(self, batch: dict[str, torch.Tensor]) -> tuple[float, float]:
-        """One critic and one actor step and the Polyak update; returns (critic, actor) losses."""
-        with torch.no_grad():
-            next_probs = torch.softmax(self.critic_target(batch["next_obs"], self.actor_target(batch["next_obs"])), -1)
-            target = categorical_projection(next_probs, batch["ret"], batch["discount"], self.support)
-        logits = self.critic(batch["obs"], batch["action"])
-        critic_loss = -(target * torch.log_softmax(logits, -1)).sum(-1).mean()
-        self.critic_opt.zero_grad()
-        critic_loss.backward()
-        self.critic_opt.step()
-
-        self.critic.requires_grad_(False)  # the actor step needs no critic weight gradients
-        probs = torch.softmax(self.critic(batch["obs"], self.actor(batch["obs"])), -1)
-        actor_loss = -(probs @ self.support).mean()
-        self.actor_opt.zero_grad()
-        actor_loss.backward()
-        self.actor_opt.step()
-        self.critic.requires_grad_(True)
-
-        with torch.no_grad():
-            for net, target_net in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
-                for p, tp in zip(net.parameters(), target_net.parameters()):
-                    tp.lerp_(p, self.cfg.tau)
-        return critic_loss.item(), actor_loss.item()
-
-    def state_dict(self) -> dict:
-        return {name: getattr(self, name).state_dict() for name in
-                ("actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt")}
-
-    def load_state_dict(self, state: dict) -> None:
-        for name, value in state.items():
-            getattr(self, name).load_state_dict(value)
-
-
-def _save(path: Path, agent: D4PG, step: int, meta: dict) -> None:
-    torch.save({"config": asdict(agent.cfg), "meta": meta, "step": step, "agent": agent.state_dict()}, path)
-
-
-def _load(path: str | Path) -> dict:
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
-def train(cfg: D4PGConfig, output_dir: Path, seed: int, obs_noise_std: float = 0.0, resume: bool = False) -> Path:
-    """Train (or, with `resume`, continue from the latest checkpoint in `output_dir`) and write
-    `final_model.pt`, `config.json`, `episodes.csv` and `losses.csv` (critic cross-entropy; actor
-    loss −E[Z], REWARD_SCALE units); returns the model path.
-    Checkpoints: `checkpoints/d4pg_<step>.pt` (networks, optimisers, step) and the latest replay
-    buffer."""
-    output_dir = Path(output_dir)
-    ckpt_dir = output_dir / "checkpoints"
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(seed)
-    envs = gym.vector.SyncVectorEnv(
-        [lambda: make_env(obs_noise_std, max_episode_steps=cfg.max_episode_steps) for _ in range(cfg.num_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    low, high = action_limits(envs.envs[0])
-    meta = {"action_low": low, "action_high": high, "privileged": False}
-    obs_dim = envs.single_observation_space.shape[0]
-    agent, buffer = D4PG(cfg, obs_dim), ReplayBuffer(cfg.buffer_size, obs_dim)
-    step = 0
-    latest = max(ckpt_dir.glob(CHECKPOINT_GLOB), default=None)
-    if latest is not None:
-        if not resume:
-            raise FileExistsError(f"{ckpt_dir} already holds checkpoints; pass resume=True (--resume) to continue")
-        ckpt = _load(latest)
-        agent.load_state_dict(ckpt["agent"])
-        buffer.load(ckpt_dir / REPLAY_BUFFER)
-        step = ckpt["step"]
-    rng = np.random.default_rng(seed + step)
-    (output_dir / "config.json").write_text(json.dumps(
-        {"algo": "d4pg", "seed": seed, "obs_noise_std": obs_noise_std, "asymmetric": False, "config": asdict(cfg),
-         **meta}, indent=2))
-    accumulators = [NStepAccumulator(cfg.n_step, cfg.gamma, buffer) for _ in range(cfg.num_envs)]
-    log = EpisodeLog(output_dir / "episodes.csv")
-    new_loss_log = not (output_dir / "losses.csv").exists()
-    loss_log = open(output_dir / "losses.csv", "a")
-    if new_loss_log:
-        loss_log.write("step,critic_loss,actor_loss\n")
-    obs, _ = envs.reset(seed=seed + step)
-    bar = tqdm(total=cfg.total_steps, initial=step, unit="step", desc="d4pg", mininterval=1.0)
-    losses: list[tuple[float, float]] = []
-    try:
-        while step < cfg.total_steps:
-            if step < cfg.learning_starts:
-                action = rng.uniform(-1, 1, (cfg.num_envs, ACTION_DIM)).astype(np.float32)
-            else:
-                with torch.no_grad():
-                    action = agent.actor(torch.from_numpy(obs)).numpy()
-                action = np.clip(action + cfg.exploration_std * rng.standard_normal(action.shape), -1, 1)
-                action = action.astype(np.float32)
-            next_obs, reward, terminated, truncated, info = envs.step(action)
-            previous, step = step, step + cfg.num_envs
-            bar.update(cfg.num_envs)
-            for i, acc in enumerate(accumulators):
-                done = terminated[i] or truncated[i]
-                final = info["final_obs"][i] if done else next_obs[i]
-                acc.step(obs[i], action[i], float(reward[i]), final, bool(terminated[i]), bool(truncated[i]))
-                if done:
-                    ep, status = info["final_info"]["episode"], info["final_info"]["status"][i]
-                    log.add(step, float(ep["r"][i]), int(ep["l"][i]), str(status))
-                    bar.set_postfix(log.summary(), refresh=False)
-            obs = next_obs
-            if step >= cfg.learning_starts and buffer.size >= cfg.batch_size:
-                for _ in range(cfg.gradient_steps):
-                    losses.append(agent.update(buffer.sample(cfg.batch_size, rng)))
-            if losses and (step // LOG_EVERY > previous // LOG_EVERY or step >= cfg.total_steps):
-                critic_loss, actor_loss = np.mean(losses, axis=0)
-                loss_log.write(f"{step},{critic_loss:.6g},{actor_loss:.6g}\n")
-                loss_log.flush()
-                losses.clear()
-            if step // cfg.checkpoint_every > previous // cfg.checkpoint_every:
-                _save(ckpt_dir / f"d4pg_{step:09d}.pt", agent, step, meta)
-                buffer.save(ckpt_dir / REPLAY_BUFFER)
-    finally:
-        bar.close()
-        log.close()
-        loss_log.close()
-        envs.close()
-    _save(output_dir / FINAL, agent, step, meta)
-    return output_dir / FINAL
-
-
-def load_controller(path: str | Path) -> ActorController:
-    """A benchmark `Controller` from a D4PG `.pt` checkpoint (the actor without exploration noise)."""
-    ckpt = _load(path)
-    cfg = D4PGConfig(**ckpt["config"])
-    actor = Actor(STATE_DIM, cfg.hidden)
-    actor.load_state_dict(ckpt["agent"]["actor"])
-    actor.eval()
-
-    @torch.no_grad()
-    def act(obs: np.ndarray) -> np.ndarray:
-        return actor(torch.from_numpy(obs).unsqueeze(0))[0].numpy()
-
-    meta = ckpt["meta"]
-    return ActorController(act, meta["action_low"], meta["action_high"], meta["privileged"])
+            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+            polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+            critic_losses.append(critic_loss.item())
+            actor_losses.append(actor_loss.item())
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/critic_loss", np.mean(critic_losses))
+        self.logger.record("train/actor_loss", np.mean(actor_losses))

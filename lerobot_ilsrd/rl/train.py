@@ -5,10 +5,10 @@
         --obs-noise-std 0.01 --asymmetric
     python -m lerobot_ilsrd.rl.train --algo d4pg --preset long --seed 0 --output-dir outputs/rl/d4pg
 
-Presets (`sac.PRESETS`, `d4pg.PRESETS`): `cpu` trains in about half an hour on one core,
-`long` is a longer run of bigger networks. An interrupted run continues from its latest
-checkpoint with `--resume`. The result is `OUTPUT_DIR/final_model.{zip,pt}`; load it (or any
-checkpoint) for the benchmark with `lerobot_ilsrd.rl.load_controller`.
+Presets (`ALGOS[algo].presets`, i.e. `sac.PRESETS`, `d4pg.PRESETS`): `cpu` trains in about half
+an hour on one core, `long` is a longer run of bigger networks. An interrupted run continues
+from its latest checkpoint with `--resume`. The result is `OUTPUT_DIR/final_model.zip`; load it
+(or any checkpoint) for the benchmark with `lerobot_ilsrd.rl.load_controller`.
 """
 
 from __future__ import annotations
@@ -19,10 +19,12 @@ from pathlib import Path
 
 import torch
 
+from . import algos
+
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--algo", choices=("sac", "d4pg"), required=True)
+    parser.add_argument("--algo", choices=tuple(algos.ALGOS), required=True)
     parser.add_argument("--preset", choices=("cpu", "long"), default="cpu")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output-dir", type=Path, required=True)
@@ -34,23 +36,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --output-dir")
     parser.add_argument("--torch-threads", type=int, default=1)
     args = parser.parse_args(argv)
-    if args.asymmetric and args.algo != "sac":
-        parser.error("--asymmetric is SAC's privileged critic; D4PG is trained as in the paper, without it")
+    spec = algos.ALGOS[args.algo]
+    if args.asymmetric and spec.privileged_policy is None:
+        parser.error(f"--asymmetric is SAC's privileged critic; {args.algo.upper()} is trained as in the paper, "
+                     "without it")
     if args.total_steps is not None and args.total_steps <= 0:
         parser.error("--total-steps must be positive")
     torch.set_num_threads(args.torch_threads)
 
-    if args.algo == "sac":
-        from . import sac as algo
-        extra = {"asymmetric": args.asymmetric}
-    else:
-        from . import d4pg as algo
-        extra = {}
-    cfg = algo.PRESETS[args.preset]
+    cfg = spec.presets[args.preset]
     if args.total_steps is not None:
         cfg = dataclasses.replace(cfg, total_steps=args.total_steps)
-    path = algo.train(cfg, args.output_dir, seed=args.seed, obs_noise_std=args.obs_noise_std, resume=args.resume,
-                      **extra)
+    path = algos.train(args.algo, cfg, args.output_dir, seed=args.seed, obs_noise_std=args.obs_noise_std,
+                       asymmetric=args.asymmetric, resume=args.resume)
     print(f"model: {path}  (lerobot_ilsrd.rl.load_controller)")
 
 
