@@ -1,7 +1,10 @@
 """lerobot-ilsrd: imitation-learned 6-DOF spacecraft rendezvous and docking, a LeRobot plugin.
 
-Importing this package registers the gymnasium id `SpacecraftDocking-v0`, LeRobot's env type
-`spacecraft_docking` and the policy types `ilsrd` and `vanilla_bc`.
+Importing this package only registers: the gymnasium id `SpacecraftDocking-v0` at once
+(gymnasium and the pure-NumPy task definition are all it imports), and LeRobot's env type
+`spacecraft_docking`, policy types `ilsrd` and `vanilla_bc` and processor step
+`ilsrd_clip_action` as soon as LeRobot's registries are loaded (see `_registration`), so
+`import lerobot_ilsrd.envs.dynamics` imports neither torch nor LeRobot.
 """
 
 import logging
@@ -9,11 +12,8 @@ import logging
 import gymnasium as gym
 from gymnasium.envs.registration import WrapperSpec
 
-from .policies.ilsrd.configuration_ilsrd import ILSRDConfig
-from .policies.vanilla_bc.configuration_vanilla_bc import VanillaBCConfig  # registers the policy type `vanilla_bc`
-from .envs.lerobot_env import EPISODE_STEPS, GYM_ID, SpacecraftDockingEnvConfig
-from .policies.ilsrd.processor_ilsrd import ClipActionProcessorStep  # registers the step for pipeline loading
-
+from . import _registration
+from .envs.task import EPISODE_STEPS, GYM_ID
 
 
 def _shorten_torchcodec_warning(record: logging.LogRecord) -> bool:
@@ -35,4 +35,6 @@ if GYM_ID not in gym.registry:
             WrapperSpec("EpisodeEndInfo", "lerobot_ilsrd.envs.docking_env:EpisodeEndInfo", {}),),
     )
 
-__all__ = ["GYM_ID", "ClipActionProcessorStep", "ILSRDConfig", "SpacecraftDockingEnvConfig", "VanillaBCConfig"]
+_registration.install()
+
+__all__ = ["GYM_ID"]
