@@ -212,7 +212,7 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=seed_ranges.first("dagger"),
                    help="first rollout seed (the dagger range, disjoint from every other role's)")
     p.add_argument("--workers", type=int, default=1, help="expert labelling processes")
-    p.add_argument("--num-workers", type=int, default=1, help="lerobot-train data-loading workers")
+    p.add_argument("--num-workers", type=int, default=0, help="lerobot-train data-loading workers (0: in-process)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--decay-lr", type=float, default=None,
                    help="fine-tunes decay the learning rate along a cosine to this (ilsrd's scheduler_decay_lr); "

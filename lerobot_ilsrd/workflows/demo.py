@@ -48,7 +48,7 @@ STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval",
 def stream(cmd: list, log: Path) -> int:
     """Run a stage's command with its output shown live and kept in `log`; returns its status."""
     print(f"$ {' '.join(str(c) for c in cmd)}\n  (log: {log})", flush=True)
-    env = offline_env(OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+    env = offline_env()
     with open(log, "wb") as f:
         proc = subprocess.Popen([str(c) for c in cmd], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
         try:
@@ -154,20 +154,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
     p.add_argument("--expert", choices=EXPERTS, default="mpc")
-    p.add_argument("--episodes", type=int, default=50, help="MPC demonstrations from the paper's starts")
-    p.add_argument("--coverage-episodes", type=int, default=800, help="short coverage episodes")
+    p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
+    p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--coverage-steps", type=int, default=300)
     p.add_argument("--target-coverage", type=float, default=0.0,
                    help="fraction of coverage episodes starting near the port, nearly still (ilsrd-record)")
-    p.add_argument("--ilsrd-steps", type=int, default=8000)
+    p.add_argument("--ilsrd-steps", type=int, default=5000)
     p.add_argument("--bc-steps", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=None, help="override the presets' batch size")
-    p.add_argument("--dagger-rounds", type=int, default=2)
+    p.add_argument("--dagger-rounds", type=int, default=3)
     p.add_argument("--dagger-rollouts", type=int, default=20)
-    p.add_argument("--label-every", type=int, default=25)
-    p.add_argument("--segment-steps", type=int, default=100)
-    p.add_argument("--dagger-train-steps", type=int, default=2500)
+    p.add_argument("--label-every", type=int, default=50)
+    p.add_argument("--segment-steps", type=int, default=50)
+    p.add_argument("--dagger-train-steps", type=int, default=1500)
     p.add_argument("--dagger-decay-lr", type=float, default=1e-5,
                    help="DAgger fine-tunes decay the learning rate along a cosine to this (ilsrd-dagger --decay-lr)")
     p.add_argument("--validation-episodes", type=int, default=20, help="DAgger's per-round score")
@@ -175,7 +175,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--test-seed", type=int, default=seeds.first("test"))
     p.add_argument("--workers", type=int, default=2,
                    help="expert processes (recording, DAgger labelling, the benchmark's MPC and PID episodes)")
-    p.add_argument("--num-workers", type=int, default=1, help="lerobot-train data-loading workers")
+    p.add_argument("--num-workers", type=int, default=0,
+                   help="lerobot-train data-loading workers (0: in-process, both cores train; see column_cache)")
     args = p.parse_args(argv)
     for name in ("episode_steps", "coverage_steps", "ilsrd_steps", "bc_steps", "dagger_rounds", "dagger_rollouts",
                  "label_every",
