@@ -31,8 +31,11 @@ def start(root, num_episodes, *extra):
     goes to ``proc.log`` (a pipe nobody reads could fill up and stall it)."""
     log = root.with_name(root.name + ".log")
     with open(log, "w") as f:
+        # SIGINT back to its default first: a shell ignores it in commands it starts with `&`, and
+        # Python then installs no KeyboardInterrupt handler (a background `make test` would fail).
         proc = subprocess.Popen(cli(root, num_episodes, *extra), env=ENV, stdout=subprocess.DEVNULL, stderr=f,
-                                start_new_session=True)
+                                start_new_session=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     proc.log = log
     return proc
 
