@@ -89,7 +89,7 @@ def _end_stored_episodes(buffer: ReplayBuffer) -> None:
         buffer.timeouts[last] = np.logical_or(buffer.timeouts[last], np.logical_not(buffer.dones[last]))
 
 
-def train(algo: str, cfg: OffPolicyConfig, output_dir: str | Path, seed: int, obs_noise_std: float = 0.0,
+def train(algo: str, cfg: OffPolicyConfig, output_dir: str | Path, seed: int, obs_noise_std: float | list[float] = 0.0,
           asymmetric: bool = False, resume: bool = False) -> Path:
     """Train `algo` (a key of `ALGOS`) from scratch or, with `resume`, on from the latest
     checkpoint in `output_dir` (its networks, optimisers, step count and replay buffer; new

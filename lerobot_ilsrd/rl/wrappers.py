@@ -57,7 +57,7 @@ class PrivilegedState(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         return np.concatenate([observation, scale_observation(self.env.unwrapped.state)])
 
 
-def make_env(obs_noise_std: float = 0.0, privileged: bool = False, max_episode_steps: int | None = None,
+def make_env(obs_noise_std: float | list[float] = 0.0, privileged: bool = False, max_episode_steps: int | None = None,
              **env_kwargs) -> gym.Env:
     """The training env (see the module docstring); `env_kwargs` go to `gym.make`."""
     if max_episode_steps is not None:
