@@ -62,15 +62,32 @@ def convergence_step(states: np.ndarray, tolerance: float = 0.05, window: int = 
     so a policy converging to a wrong state gets a small CS, as Vanilla BC does in Table 2.
     None if no window qualifies.
     """
+    means = _window_errors_to_final(states, window)
+    if means is None:
+        return None
+    hits = np.flatnonzero(means <= tolerance)
+    return int(hits[0]) if hits.size else None
+
+
+def convergence_step_argmin(states: np.ndarray, window: int = CS_WINDOW) -> int | None:
+    """CS read literally: the first t whose window [t, t + 20) has the minimum mean error to the
+    final state (same error as `convergence_step`). On a trajectory that still moves by any amount
+    at its end, that is T − 19, the window ending at the final state; only an exactly constant
+    tail gives its first step. Reported beside the project's reading so the two can be compared."""
+    means = _window_errors_to_final(states, window)
+    return None if means is None else int(np.argmin(means))
+
+
+def _window_errors_to_final(states: np.ndarray, window: int) -> np.ndarray | None:
+    """Mean over each window [t, t + window) of ‖Δr‖ + ‖Δv‖ + α(q_t, q_T) + ‖Δω‖ to the final
+    state, one value per start t (None if the episode is shorter than a window)."""
     s = np.asarray(states, dtype=float)
+    if len(s) < window:
+        return None
     final = s[-1]
     err = (np.linalg.norm(s[:, :3] - final[:3], axis=1) + np.linalg.norm(s[:, 3:6] - final[3:6], axis=1)
            + dyn.attitude_error_angle(s[:, 6:10], final[6:10]) + np.linalg.norm(s[:, 10:13] - final[10:13], axis=1))
-    if len(err) < window:
-        return None
-    means = np.convolve(err, np.ones(window) / window, mode="valid")
-    hits = np.flatnonzero(means <= tolerance)
-    return int(hits[0]) if hits.size else None
+    return np.convolve(err, np.ones(window) / window, mode="valid")
 
 
 def rotation_increments(states: np.ndarray) -> np.ndarray:
@@ -105,7 +122,8 @@ def episode_metrics(states: np.ndarray, actions: np.ndarray | None, task: Dockin
                     cs_tolerance: float = 0.05) -> dict:
     """All per-episode metrics as a flat dict of floats (None where undefined).
 
-    * ``cs``: convergence step (see `convergence_step`).
+    * ``cs``: convergence step (see `convergence_step`); ``cs_argmin``: the paper's sentence read
+      literally (`convergence_step_argmin`).
     * ``sec``: stepwise energy consumption (W_F + W_τ) / T, J per step — "SEC is computed based
       on the episode length". From the applied actions when given, else (and always as
       ``sec_inverse_dynamics``) from central-difference inverse dynamics, as the paper does for
@@ -123,7 +141,7 @@ def episode_metrics(states: np.ndarray, actions: np.ndarray | None, task: Dockin
         raise ValueError("states contain NaN or inf")
     T = len(s) - 1
     terms = error_terms(s, task)
-    out: dict = {"steps": T, "cs": convergence_step(s, cs_tolerance)}
+    out: dict = {"steps": T, "cs": convergence_step(s, cs_tolerance), "cs_argmin": convergence_step_argmin(s)}
     if len(s) >= 3:
         thrust, torque = dyn.inverse_dynamics(s, task.dt, task.params)
         w_f, w_t = energy(s, thrust, torque, task, start=1)

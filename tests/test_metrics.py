@@ -73,6 +73,13 @@ def test_convergence_step_by_hand():
     assert metrics.convergence_step(states, tolerance=0.1) == 99
     assert metrics.convergence_step(states, tolerance=0.16) == 98
     assert metrics.convergence_step(states[:10]) is None
+    # The paper's sentence read literally: the window of minimum mean error, here the first
+    # of the exactly constant tail ...
+    assert metrics.convergence_step_argmin(states) == 100
+    # ... and, once the tail still moves at all, the last window (ending at the final state).
+    states[100:, 0] += 1e-6 * (300 - np.arange(100, 300))
+    assert metrics.convergence_step_argmin(states) == 300 - metrics.CS_WINDOW
+    assert metrics.convergence_step_argmin(states[:10]) is None
 
 
 def test_terminal_precisions_and_esr_match_the_env_reward():

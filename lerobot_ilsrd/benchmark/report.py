@@ -9,7 +9,7 @@ import numpy as np
 from ..envs import metrics
 from ..envs.dynamics import STATE_NAMES
 
-COLUMNS = (("cs", "CS", "{:.1f}"), ("sec", "SEC (J/step)", "{:.3f}"),
+COLUMNS = (("cs", "CS", "{:.1f}"), ("cs_argmin", "CS argmin", "{:.1f}"), ("sec", "SEC (J/step)", "{:.3f}"),
            ("sec_inverse_dynamics", "SEC inv. dyn.", "{:.3f}"), ("ttp", "ATTP", "{:.3f}"),
            ("trp", "ATRP", "{:.3f}"), ("esr", "ESR", "{:.3f}"), ("time_to_dock_s", "time to dock (s)", "{:.1f}"))
 
