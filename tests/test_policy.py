@@ -128,6 +128,37 @@ def test_adt_anchors_every_query_to_the_state_and_zero_does_not():
     assert torch.equal(decoder_queries(zero, s1), decoder_queries(zero, s2))
 
 
+@pytest.mark.parametrize("mode", ["act", "paper"])
+def test_p_adt_goes_into_every_layer_or_once_at_the_input(mode):
+    """"paper": the decoder's input is Y = ψ_s + P_ADT and no position reaches any layer (eq. of
+    §3.3); "act": the input is ψ_s and P_ADT is passed to every layer. n_encoder_layers 0 feeds
+    the memory [φ_z(z), ψ_s] to the decoder unchanged."""
+    policy = ILSRDPolicy(config(positional_embedding=mode, n_encoder_layers=0), dataset_stats=STATS)
+    model, seen = policy.model, {}
+    model.decoder.register_forward_pre_hook(lambda m, args, kwargs: seen.update(args=args, kwargs=kwargs),
+                                            with_kwargs=True)
+    state = torch.randn(3, 13)
+    policy.eval()
+    chunk = policy.predict_action_chunk({"observation.state": state})
+    assert chunk.shape == (3, policy.config.horizon, 6) and torch.isfinite(chunk).all()
+    queries, memory = seen["args"]
+    anchor = decoder_queries(policy, state)
+    p_adt = model.decoder_pos.weight.unsqueeze(1)
+    s = model.state_encoder(state, policy._unnorm_state(state))
+    assert torch.allclose(memory, torch.stack([model.latent_proj(torch.zeros(3, 32)), s]))
+    if mode == "paper":
+        assert torch.allclose(queries, anchor + p_adt)
+        assert seen["kwargs"]["decoder_pos_embed"] is None and seen["kwargs"]["encoder_pos_embed"] is None
+        assert not hasattr(model, "memory_pos")
+    else:
+        assert torch.allclose(queries, anchor) and torch.equal(seen["kwargs"]["decoder_pos_embed"], p_adt)
+        assert torch.equal(seen["kwargs"]["encoder_pos_embed"], model.memory_pos.weight.unsqueeze(1))
+    policy.train()
+    loss, _ = policy.forward(batch_for(policy.config))
+    loss.backward()
+    assert model.decoder_pos.weight.grad.abs().sum() > 0
+
+
 def test_save_and_load_give_identical_actions_and_processors_round_trip(tmp_path):
     cfg = config()
     policy = ILSRDPolicy(cfg, dataset_stats=STATS)
@@ -171,6 +202,7 @@ def test_state_servo_inverts_the_nominal_dynamics():
 @pytest.mark.parametrize("kwargs, match", [
     ({"chunk_size": 4, "chunk_stride": 1, "temporal_aggregation": False, "n_action_steps": 5}, "n_action_steps"),
     ({"decoder_target": "random"}, "decoder_target"),
+    ({"positional_embedding": "sinusoidal"}, "positional_embedding"),
     ({"prediction": "torque"}, "prediction"),
     ({"n_action_steps": 2}, "n_action_steps must be 1"),
 ])
@@ -256,3 +288,24 @@ def test_cosine_schedule_decays_over_the_run():
     assert opt.param_groups[0]["lr"] == pytest.approx(1e-5) and all(a >= b for a, b in zip(lrs, lrs[1:]))
     with pytest.raises(ConfigFieldError, match="scheduler_decay_lr"):
         ILSRDConfig(optimizer_lr=1e-3, scheduler_decay_lr=2e-3)
+
+
+def test_the_paper_preset_is_table_1_and_section_3_3():
+    """configs/ilsrd_paper.json against the paper's Table 1 (chunk 500, batch 256, 400 steps of
+    AdamW at lr 7e-4 and wd 5e-5, 4 heads, 3 CVAE-encoder and 4 decoder layers) and §3.3 (state
+    targets, memory [φ_z, ψ_s] fed to the decoder directly, the raw state embedded, Y = ψ_s +
+    P_ADT, κ = 1/n, losses on normalised and physical values)."""
+    import json
+
+    from lerobot_ilsrd.presets import preset_path
+
+    preset = json.loads(preset_path("ilsrd_paper").read_text())
+    cfg = ILSRDConfig(**{k: v for k, v in preset["policy"].items() if k not in ("type", "device")}, **FEATURES)
+    assert (preset["batch_size"], preset["steps"]) == (256, 400)
+    assert (cfg.chunk_size, cfg.chunk_stride, cfg.prediction, cfg.horizon) == (500, 1, "state", 500)
+    assert (cfg.n_heads, cfg.n_vae_encoder_layers, cfg.n_decoder_layers, cfg.n_encoder_layers) == (4, 3, 4, 0)
+    assert (cfg.optimizer_lr, cfg.optimizer_weight_decay, type(cfg.get_optimizer_preset()).__name__) == \
+        (7e-4, 5e-5, "AdamWConfig")
+    assert cfg.decoder_target == "anchored" and cfg.positional_embedding == "paper"
+    assert not cfg.multiscale_features and cfg.temporal_aggregation and cfg.kappa == 1 / 500
+    assert cfg.physical_loss_weight > 0 and cfg.normalized_state_loss_weight > 0 and cfg.use_vae

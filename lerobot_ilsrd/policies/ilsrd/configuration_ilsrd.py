@@ -16,6 +16,7 @@ from ...envs.task import TASK
 from ..common import ACTION_LOSSES, adamw_preset, validate_plant_fields, validate_state_action_features
 
 DECODER_TARGETS = ("anchored", "zero", "learnable")
+POSITIONAL_EMBEDDINGS = ("act", "paper")
 PREDICTIONS = ("action", "state")
 ACTION_TRANSFORMS = ("none", "asinh")
 MAX_AGGREGATION_EXPONENT = 50.0
@@ -40,7 +41,11 @@ class ILSRDConfig(PreTrainedConfig):
             the nominal model below).
         decoder_target: "anchored" (ADT: queries ψ_s(s_t) repeated over the chunk), "zero"
             (LeRobot ACT) or "learnable" (free parameters). P_ADT is a learned positional
-            embedding added to queries and keys in every decoder layer (ACT's convention).
+            embedding; positional_embedding says where it goes. "act" (LeRobot ACT's convention):
+            P_ADT is added to the queries and self-attention keys in every decoder layer, and a
+            learned 2-token embedding to the memory's keys. "paper" (§3.3 as written): once, at
+            the decoder input, Y = [ψ_s(s_t), …] + P_ADT, and the memory's keys carry no
+            position (K = M·W^K).
         temporal_aggregation / aggregation_coeff: executed action = Σ w̃_i a_i over all chunks
             predicting this step, w_i = exp(−κ·i), i = 0 the oldest; κ defaults to 1/horizon
             as the paper's code, which weights the oldest predictions most (a feedback delay of
@@ -80,6 +85,7 @@ class ILSRDConfig(PreTrainedConfig):
 
     prediction: str = "action"
     decoder_target: str = "anchored"
+    positional_embedding: str = "act"
     temporal_aggregation: bool = True
     aggregation_coeff: float | None = None
     aggregation_renormalize: bool = True
@@ -144,6 +150,7 @@ class ILSRDConfig(PreTrainedConfig):
         """Every field's type and range, named in the error (see `envs.checks`)."""
         checks.choice("prediction", self.prediction, PREDICTIONS)
         checks.choice("decoder_target", self.decoder_target, DECODER_TARGETS)
+        checks.choice("positional_embedding", self.positional_embedding, POSITIONAL_EMBEDDINGS)
         checks.choice("action_loss", self.action_loss, ACTION_LOSSES)
         checks.choice("action_transform", self.action_transform, ACTION_TRANSFORMS)
         checks.choice("feedforward_activation", self.feedforward_activation, ("relu", "gelu", "glu"))

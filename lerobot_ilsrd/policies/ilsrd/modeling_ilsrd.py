@@ -4,7 +4,7 @@ CVAE: ψ_s (state) and ψ_a (target) project into one d-dimensional space; a tra
 over [ψ_s(s), ψ_a(a₁), …, ψ_a(aₙ)] + P_VAE gives μ and log σ² from the state token; z is
 reparameterised in training and 0 at inference. Decoder memory M = [φ_z(z), ψ_s(s_t)] (through
 `n_encoder_layers` of ACT's encoder); queries are the decoder target (ADT: ψ_s(s_t) repeated)
-with P_ADT. The predicted knots are interpolated to a dense chunk and aggregated over time.
+with P_ADT (in every layer, as ACT, or once at the input, as the paper: `positional_embedding`). The predicted knots are interpolated to a dense chunk and aggregated over time.
 """
 
 from __future__ import annotations
@@ -78,7 +78,9 @@ class ILSRD(nn.Module):
             self.register_buffer("vae_pos", create_sinusoidal_pos_embedding(n + 1, d).unsqueeze(1))
         self.latent_proj = nn.Linear(config.latent_dim, d)  # φ_z
         self.encoder = ACTEncoder(config)
-        self.memory_pos = nn.Embedding(2, d)
+        self.paper_positions = config.positional_embedding == "paper"
+        if not self.paper_positions:
+            self.memory_pos = nn.Embedding(2, d)
         self.decoder = ACTDecoder(config)
         self.decoder_pos = nn.Embedding(n, d)  # P_ADT
         if config.decoder_target == "learnable":
@@ -116,10 +118,13 @@ class ILSRD(nn.Module):
             z = mu + (0.5 * log_var).exp() * torch.randn_like(mu)
         else:
             z = s.new_zeros(b, self.config.latent_dim)
-        memory_pos = self.memory_pos.weight.unsqueeze(1)
+        queries, query_pos = self.decoder_queries(s), self.decoder_pos.weight.unsqueeze(1)
+        if self.paper_positions:  # Y = queries + P_ADT once; memory keys without position
+            queries, query_pos, memory_pos = queries + query_pos, None, None
+        else:
+            memory_pos = self.memory_pos.weight.unsqueeze(1)
         memory = self.encoder(torch.stack([self.latent_proj(z), s]), pos_embed=memory_pos)
-        out = self.decoder(self.decoder_queries(s), memory, decoder_pos_embed=self.decoder_pos.weight.unsqueeze(1),
-                           encoder_pos_embed=memory_pos).transpose(0, 1)
+        out = self.decoder(queries, memory, decoder_pos_embed=query_pos, encoder_pos_embed=memory_pos).transpose(0, 1)
         aux = self.aux_state_head(out) if self.aux_state_head is not None else None
         return self.head(out), aux, (mu, log_var)
 
