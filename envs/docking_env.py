@@ -80,9 +80,12 @@ class SpacecraftDockingEnv(gym.Env):
     ## Disturbances
     ``obs_noise_std``: std of Gaussian sensor noise, a scalar or 13 numbers (default 0).
     Plant mismatch: the truth's ``mass_factor``, ``inertia_factor`` (scalar or 3, scales the
-    principal moments) and ``thrust_gain`` (3) differ from the nominal model that controllers
-    are told about (``nominal_params``). A thrust acceleration a commanded for the nominal mass
-    m yields ``thrust_gain · a / mass_factor`` on the true plant.
+    principal moments), ``thrust_gain`` (3) and ``thrust_misalignment_deg`` differ from the
+    nominal model that controllers are told about (``nominal_params``). A thrust acceleration a
+    commanded for the nominal mass m yields ``thrust_gain · a / mass_factor`` on the true plant,
+    turned by ``thrust_misalignment_deg`` about the body axis ``thrust_misalignment_axis``
+    (default (1, 1, 1)/√3, which couples every axis): a thruster-alignment error, fixed in the
+    body, so its effect in LVLH changes with the attitude (`dynamics.realised_thrust`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -122,6 +125,8 @@ class SpacecraftDockingEnv(gym.Env):
         mass_factor: float = 1.0,
         inertia_factor: float | list[float] = 1.0,
         thrust_gain: float | list[float] = 1.0,
+        thrust_misalignment_deg: float = 0.0,
+        thrust_misalignment_axis: tuple[float, float, float] = (1.0, 1.0, 1.0),
         render_size: int = 384,
     ):
         if render_mode is not None:
@@ -143,7 +148,14 @@ class SpacecraftDockingEnv(gym.Env):
         # A zero or reversed gain is a broken thruster, not a disturbance a controller can be asked to reject.
         gain = checks.numbers("thrust_gain", thrust_gain, 3, minimum=0, strict=True, broadcast=True) \
             / checks.positive("mass_factor", mass_factor)
-        self.true_params = dyn.PlantParams.create(n, true_J, gain)
+        angle = math.radians(checks.number("thrust_misalignment_deg", thrust_misalignment_deg, minimum=-180,
+                                           maximum=180))
+        axis = checks.numbers("thrust_misalignment_axis", thrust_misalignment_axis, 3)
+        if not np.linalg.norm(axis) > 0:
+            raise ValueError(f"thrust_misalignment_axis must not be zero, got {list(thrust_misalignment_axis)}")
+        misalignment = None if angle == 0 else \
+            np.r_[math.cos(angle / 2), math.sin(angle / 2) * axis / np.linalg.norm(axis)]
+        self.true_params = dyn.PlantParams.create(n, true_J, gain, misalignment)
         self._plant = dyn.Plant(self.true_params, self.dt)
 
         self.orbit_radius = task.orbit_radius

@@ -12,11 +12,13 @@ Frame convention, used end to end (env, orbits, MPC, metrics):
 
 Equations (n = mean motion of the circular chief orbit):
 
-    ẍ + 2nẏ = g_x f_x,   ÿ − 2nẋ − 3n²y = g_y f_y,   z̈ + n²z = g_z f_z        (CW, eq. 5)
+    ẍ + 2nẏ = u_x,   ÿ − 2nẋ − 3n²y = u_y,   z̈ + n²z = u_z                  (CW, eq. 5)
     q̇ = ½ q ⊗ (0, ω)                                                       (eq. 6)
     J ω̇ = τ − ω × Jω                                                       (eq. 7)
 
-g is the thrust gain (1 for the nominal plant; a mismatched plant scales it). As the paper
+u = f on the nominal plant. A mismatched plant realises u = R(q) R(m) R(q)ᵀ (g ⊙ f): g the
+per-axis thrust gain and m a body-fixed thruster misalignment (a unit quaternion; R(q)ᵀ takes
+the LVLH command into the body, where the thrusters are). As the paper
 does, the attitude equations treat LVLH as inertial (its rotation, n ≈ 1e-3 rad/s, is
 neglected), so the body rate relative to the chief equals the deputy's body rate.
 
@@ -62,16 +64,19 @@ class PlantParams:
     """Numerical parameters of one plant (nominal model or a mismatched truth).
 
     n: mean motion (rad/s); inertia: 3×3 body inertia J (kg·m²); thrust_gain: per-axis
-    factor between commanded and realised thrust acceleration (1 = nominal).
+    factor between commanded and realised thrust acceleration (1 = nominal);
+    thrust_misalignment: unit quaternion (scalar first) rotating the realised thrust in the
+    body frame, or None (aligned thrusters).
     """
 
     n: float
     inertia: tuple[tuple[float, float, float], ...]
     inertia_inv: tuple[tuple[float, float, float], ...]
     thrust_gain: tuple[float, float, float]
+    thrust_misalignment: tuple[float, float, float, float] | None = None
 
     @classmethod
-    def create(cls, n: float, inertia, thrust_gain=(1.0, 1.0, 1.0)) -> "PlantParams":
+    def create(cls, n: float, inertia, thrust_gain=(1.0, 1.0, 1.0), thrust_misalignment=None) -> "PlantParams":
         J = np.asarray(inertia, dtype=float)
         if J.shape != (3, 3) or not np.allclose(J, J.T) or np.any(np.linalg.eigvalsh(J) <= 0):
             raise ValueError(f"inertia must be a symmetric positive-definite 3x3 matrix, got {J.tolist()}")
@@ -80,8 +85,14 @@ class PlantParams:
             raise ValueError(f"thrust_gain must be 3 finite numbers, got {thrust_gain!r}")
         if not (math.isfinite(n) and n >= 0):
             raise ValueError(f"mean motion n must be finite and >= 0, got {n!r}")
+        m = None
+        if thrust_misalignment is not None:
+            m = np.asarray(thrust_misalignment, dtype=float).reshape(-1)
+            if m.shape != (4,) or not np.all(np.isfinite(m)) or not math.isclose(np.linalg.norm(m), 1.0, abs_tol=1e-9):
+                raise ValueError(f"thrust_misalignment must be a unit quaternion (4 numbers), got {thrust_misalignment!r}")
+            m = tuple(m.tolist())
         as_tuples = lambda M: tuple(map(tuple, M.tolist()))  # noqa: E731
-        return cls(float(n), as_tuples(J), as_tuples(np.linalg.inv(J)), tuple(g.tolist()))
+        return cls(float(n), as_tuples(J), as_tuples(np.linalg.inv(J)), tuple(g.tolist()), m)
 
 
 # --------------------------------------------------------------------------- quaternion algebra
@@ -147,18 +158,35 @@ def gyroscopic_torque(w, inertia):
     return _cross(w, _matvec(inertia, w))
 
 
+def realised_thrust(q, f, p: PlantParams):
+    """Thrust acceleration (LVLH) that command f (LVLH) yields at attitude q on plant p."""
+    g = p.thrust_gain
+    f = (g[0] * f[0], g[1] * f[1], g[2] * f[2])
+    if p.thrust_misalignment is None:
+        return f
+    return quat_rotate(q, quat_rotate(p.thrust_misalignment, quat_rotate(quat_conj(q), f)))
+
+
+def commanded_thrust(q, u, p: PlantParams):
+    """The inverse of `realised_thrust`: the command (LVLH) that yields u at attitude q."""
+    if p.thrust_misalignment is not None:
+        u = quat_rotate(q, quat_rotate(quat_conj(p.thrust_misalignment), quat_rotate(quat_conj(q), u)))
+    g = p.thrust_gain
+    return (u[0] / g[0], u[1] / g[1], u[2] / g[2])
+
+
 def state_derivative(s, u, p: PlantParams):
     """ds/dt for state s (13 components) under action u (6 components) on plant p."""
     ax, ay, az = cw_free_acceleration(s, p.n)
-    g = p.thrust_gain
     q = s[6:10]
     w = s[10:13]
+    fx, fy, fz = realised_thrust(q, u[0:3], p)
     dq = quat_mul(q, (0.0, w[0], w[1], w[2]))
     gyro = gyroscopic_torque(w, p.inertia)
     dw = _matvec(p.inertia_inv, (u[3] - gyro[0], u[4] - gyro[1], u[5] - gyro[2]))
     return (
         s[3], s[4], s[5],
-        ax + g[0] * u[0], ay + g[1] * u[1], az + g[2] * u[2],
+        ax + fx, ay + fy, az + fz,
         0.5 * dq[0], 0.5 * dq[1], 0.5 * dq[2], 0.5 * dq[3],
         dw[0], dw[1], dw[2],
     )
@@ -216,7 +244,7 @@ def inverse_dynamics(states: np.ndarray, dt: float, p: PlantParams):
     dv = (s[2:, 3:6] - s[:-2, 3:6]) / (2 * dt)
     dw = (s[2:, 10:13] - s[:-2, 10:13]) / (2 * dt)
     acc_g = np.stack(cw_free_acceleration(tuple(mid.T), p.n), axis=-1)
-    thrust = (dv - acc_g) / np.asarray(p.thrust_gain)
+    thrust = np.stack(commanded_thrust(tuple(mid[:, 6:10].T), tuple((dv - acc_g).T), p), axis=-1)
     J = np.asarray(p.inertia)
     w = mid[:, 10:13]
     torque = dw @ J.T + np.cross(w, w @ J.T)

@@ -177,6 +177,33 @@ def test_inverse_dynamics_recovers_applied_wrench():
     assert np.allclose(torque[interior], actions[1:, 3:][interior], atol=2e-2)
 
 
+def test_misaligned_thrust_is_the_command_turned_in_the_body_frame():
+    """Free space (n = 0), no rotation: after t seconds of constant command f the velocity is
+    exactly t·R_q·R_m·R_qᵀ·(g ⊙ f), with the rotations built by scipy from the quaternions
+    (an independent statement of the body-fixed misalignment); inverse dynamics on that plant
+    recovers the command."""
+    from scipy.spatial.transform import Rotation
+
+    q = np.array([0.8, 0.2, -0.4, 0.4]) / np.linalg.norm([0.8, 0.2, -0.4, 0.4])
+    angle, axis = math.radians(7.0), np.array([1.0, 1.0, 1.0]) / math.sqrt(3)
+    m = np.r_[math.cos(angle / 2), math.sin(angle / 2) * axis]
+    gain = np.array([0.9, 1.1, 1.0])
+    plant = dyn.PlantParams.create(0.0, J, gain, m)
+    f = np.array([0.05, -0.1, 0.02])
+    state = np.r_[[10.0, 20, 5], [0, 0, 0], q, [0, 0, 0]]
+    steps = 30
+    traj = [state]
+    for _ in range(steps):
+        traj.append(np.array(dyn.rk4_step(traj[-1].tolist(), np.r_[f, 0, 0, 0].tolist(), plant, DT)))
+    as_rot = lambda quat: Rotation.from_quat(np.r_[quat[1:], quat[0]])  # noqa: E731 scipy is scalar-last
+    expected = (as_rot(q) * as_rot(m) * as_rot(q).inv()).apply(gain * f)
+    assert np.allclose(traj[-1][3:6], steps * DT * expected, atol=1e-12)
+    thrust, _ = dyn.inverse_dynamics(np.array(traj), DT, plant)
+    assert np.allclose(thrust, f, atol=1e-9)
+    with pytest.raises(ValueError, match="thrust_misalignment"):
+        dyn.PlantParams.create(N, J, thrust_misalignment=[1, 1, 0, 0])
+
+
 @pytest.mark.parametrize("bad", [np.eye(3) * -1, np.ones((3, 3)), np.zeros((2, 2))])
 def test_bad_inertia_is_rejected(bad):
     with pytest.raises(ValueError, match="inertia"):

@@ -1,5 +1,7 @@
 """SpacecraftDocking-v0: API conformance, determinism, validation, robustness, LeRobot config."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -156,12 +158,23 @@ def test_sensor_noise_and_plant_mismatch():
     dw = finals[2.0][10] / finals[1.0][10]
     assert np.isclose(dv, 0.5, rtol=1e-3) and np.isclose(dw, 0.5, rtol=1e-9)
 
+    # A 10° misalignment about body z at identity attitude turns an along-track push by 10°
+    # in the x-y plane; the nominal model the controllers see is unchanged.
+    env = make(thrust_misalignment_deg=10.0, thrust_misalignment_axis=(0, 0, 2))
+    env.reset(options={"initial_state": start})
+    env.step([0.1, 0, 0, 0, 0, 0])
+    v = env.unwrapped.state[3:6]  # from rest; CW coupling over one step is ~1e-6 of it
+    assert np.isclose(math.degrees(math.atan2(v[1], v[0])), 10.0, atol=0.05) and abs(v[2]) < 1e-12
+    assert env.unwrapped.nominal_params == make().unwrapped.nominal_params
+
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"max_thrust": -1}, "max_thrust"), ({"dt": 0}, "dt"), ({"obs_noise_std": [1, 2]}, "obs_noise_std"),
     ({"keep_out_radius": 5}, "keep_out_radius"), ({"target_quaternion": (1, 1, 0, 0)}, "target_quaternion"),
     ({"render_mode": "human"}, "render_mode"), ({"separation_range": (10, 5)}, "separation_range"),
     ({"render_size": 10}, "render_size"),
+    ({"thrust_misalignment_deg": 200}, "thrust_misalignment_deg"),
+    ({"thrust_misalignment_axis": (0, 0, 0)}, "thrust_misalignment_axis"),
 ])
 def test_bad_configuration_names_the_field(kwargs, match):
     with pytest.raises(ValueError, match=match):
