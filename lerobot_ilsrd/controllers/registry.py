@@ -120,3 +120,29 @@ def make_controller(name: str, env, checkpoint: Path | None = None):
     if spec.needs_checkpoint and checkpoint is None:
         raise ValueError(f"controller {name!r} needs a checkpoint (--checkpoint {name}=PATH)")
     return spec.factory(env, checkpoint)
+
+
+def parse_checkpoints(items: list[str], controllers: list[str]) -> dict[str, Path]:
+    """`--checkpoint NAME=PATH` arguments → {name: path}, each path checked to exist and to be
+    the checkpoint type its controller takes, and one given for every learned controller in
+    `controllers`. Raises ValueError naming the bad argument."""
+    learned = [n for n, spec in CONTROLLERS.items() if spec.needs_checkpoint]
+    checkpoints = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or name not in learned:
+            raise ValueError(f"--checkpoint must be NAME=PATH with NAME in {','.join(learned)}, got {item!r}")
+        if not Path(path).exists():
+            raise ValueError(f"--checkpoint {name}: {path} does not exist")
+        try:
+            found = checkpoint_type(Path(path))
+        except ValueError as e:
+            raise ValueError(f"--checkpoint {name}: {e}") from None
+        if found != CONTROLLERS[name].checkpoint_type:
+            raise ValueError(f"--checkpoint {name}={path}: a {found!r} checkpoint, but {name} ({CONTROLLERS[name].label}) "
+                             f"needs type {CONTROLLERS[name].checkpoint_type!r}")
+        checkpoints[name] = Path(path)
+    for c in controllers:
+        if CONTROLLERS[c].needs_checkpoint and c not in checkpoints:
+            raise ValueError(f"controller {c!r} needs --checkpoint {c}=PATH")
+    return checkpoints
