@@ -272,11 +272,16 @@ def test_bad_action_transform_is_named():
         config(action_transform_scale=[0.0] * 6)
 
 
-def test_cosine_schedule_decays_over_the_run():
-    """scheduler_decay_lr: LeRobot's cosine schedule, fitted to the run's --steps by LeRobot itself;
-    None (the default, and every checkpoint saved before the field) keeps the rate constant."""
-    assert ILSRDConfig().get_scheduler_preset() is None
-    cfg = ILSRDConfig(optimizer_lr=1e-3, scheduler_decay_lr=1e-5)
+@pytest.mark.parametrize("config_class", ["ilsrd", "vanilla_bc"])
+def test_cosine_schedule_decays_over_the_run(config_class):
+    """scheduler_decay_lr (both policies, so DAgger fine-tunes either the same way): LeRobot's
+    cosine schedule, fitted to the run's --steps by LeRobot itself; None (the default, and every
+    checkpoint saved before the field) keeps the rate constant."""
+    from lerobot_ilsrd.policies.vanilla_bc.configuration_vanilla_bc import VanillaBCConfig
+
+    config_class = {"ilsrd": ILSRDConfig, "vanilla_bc": VanillaBCConfig}[config_class]
+    assert config_class().get_scheduler_preset() is None
+    cfg = config_class(optimizer_lr=1e-3, scheduler_decay_lr=1e-5)
     opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=cfg.optimizer_lr)
     sched = cfg.get_scheduler_preset().build(opt, num_training_steps=200)
     lrs = []
@@ -287,7 +292,7 @@ def test_cosine_schedule_decays_over_the_run():
     assert lrs[0] == pytest.approx(1e-3) and lrs[100] == pytest.approx(0.5 * (1e-3 + 1e-5), rel=0.02)
     assert opt.param_groups[0]["lr"] == pytest.approx(1e-5) and all(a >= b for a, b in zip(lrs, lrs[1:]))
     with pytest.raises(ConfigFieldError, match="scheduler_decay_lr"):
-        ILSRDConfig(optimizer_lr=1e-3, scheduler_decay_lr=2e-3)
+        config_class(optimizer_lr=1e-3, scheduler_decay_lr=2e-3)
 
 
 def test_the_paper_preset_is_table_1_and_section_3_3():

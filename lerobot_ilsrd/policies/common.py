@@ -1,17 +1,19 @@
 """What the project's LeRobot policies (`ilsrd`, `vanilla_bc`) share: the state → action
 feature contract of `SpacecraftDocking-v0`, the normalisation-stats check, the actuator-limit
-fields and the AdamW preset."""
+fields, the AdamW preset and the optional cosine decay of the learning rate."""
 
 from __future__ import annotations
 
 from lerobot.configs import FeatureType, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from ..envs import checks
 from ..envs.dynamics import ACTION_DIM, STATE_DIM
 
 ACTION_LOSSES = ("l1", "mse")
+RUN_LENGTH_DECAY = 10**9  # "decay over the whole run": LeRobot scales a longer decay down to --steps
 
 
 def validate_state_action_features(config: PreTrainedConfig, policy: str) -> None:
@@ -51,3 +53,19 @@ def adamw_preset(config: PreTrainedConfig) -> AdamWConfig:
     """AdamW from the config's optimizer_lr, optimizer_weight_decay and optimizer_grad_clip_norm."""
     return AdamWConfig(lr=config.optimizer_lr, weight_decay=config.optimizer_weight_decay,
                        grad_clip_norm=config.optimizer_grad_clip_norm)
+
+
+def decay_scheduler_preset(config: PreTrainedConfig) -> CosineDecayWithWarmupSchedulerConfig | None:
+    """`scheduler_decay_lr`: None keeps the rate constant; a number decays it along a cosine from
+    optimizer_lr to that value over each lerobot-train run's --steps (each DAgger fine-tune is a
+    run of its own)."""
+    if config.scheduler_decay_lr is None:
+        return None
+    # LeRobot shortens a decay longer than the run to the run's --steps (and the warm-up with it).
+    return CosineDecayWithWarmupSchedulerConfig(num_warmup_steps=0, num_decay_steps=RUN_LENGTH_DECAY,
+                                                peak_lr=config.optimizer_lr, decay_lr=config.scheduler_decay_lr)
+
+
+def validate_decay(config: PreTrainedConfig) -> None:
+    if config.scheduler_decay_lr is not None:
+        checks.number("scheduler_decay_lr", config.scheduler_decay_lr, minimum=0, maximum=config.optimizer_lr)

@@ -13,14 +13,14 @@ from ...envs import checks
 from ...envs.checks import ConfigFieldError
 from ...envs.dynamics import ACTION_DIM
 from ...envs.task import TASK
-from ..common import ACTION_LOSSES, adamw_preset, validate_plant_fields, validate_state_action_features
+from ..common import (ACTION_LOSSES, adamw_preset, decay_scheduler_preset, validate_decay, validate_plant_fields,
+                      validate_state_action_features)
 
 DECODER_TARGETS = ("anchored", "zero", "learnable")
 POSITIONAL_EMBEDDINGS = ("act", "paper")
 PREDICTIONS = ("action", "state")
 ACTION_TRANSFORMS = ("none", "asinh")
 MAX_AGGREGATION_EXPONENT = 50.0
-RUN_LENGTH_DECAY = 10**9  # "decay over the whole run": LeRobot scales a longer decay down to --steps
 
 
 @PreTrainedConfig.register_subclass("ilsrd")
@@ -203,8 +203,7 @@ class ILSRDConfig(PreTrainedConfig):
         checks.positive("dt", self.dt)
         checks.positive("optimizer_lr", self.optimizer_lr)
         checks.positive("optimizer_grad_clip_norm", self.optimizer_grad_clip_norm)
-        if self.scheduler_decay_lr is not None:
-            checks.number("scheduler_decay_lr", self.scheduler_decay_lr, minimum=0, maximum=self.optimizer_lr)
+        validate_decay(self)
 
     @property
     def horizon(self) -> int:
@@ -225,11 +224,7 @@ class ILSRDConfig(PreTrainedConfig):
         return adamw_preset(self)
 
     def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig | None:
-        if self.scheduler_decay_lr is None:
-            return None
-        # LeRobot shortens a decay longer than the run to the run's --steps (and the warm-up with it).
-        return CosineDecayWithWarmupSchedulerConfig(num_warmup_steps=0, num_decay_steps=RUN_LENGTH_DECAY,
-                                                    peak_lr=self.optimizer_lr, decay_lr=self.scheduler_decay_lr)
+        return decay_scheduler_preset(self)
 
     def validate_features(self) -> None:
         validate_state_action_features(self, "ilsrd")

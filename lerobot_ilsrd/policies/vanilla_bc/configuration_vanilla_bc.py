@@ -10,7 +10,8 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from ...envs import checks
 from ...envs.checks import ConfigFieldError
 from ...envs.task import TASK
-from ..common import ACTION_LOSSES, adamw_preset, validate_plant_fields, validate_state_action_features
+from ..common import (ACTION_LOSSES, adamw_preset, decay_scheduler_preset, validate_decay, validate_plant_fields,
+                      validate_state_action_features)
 
 ACTIVATIONS = ("relu", "gelu")
 
@@ -46,6 +47,7 @@ class VanillaBCConfig(PreTrainedConfig):
     optimizer_lr: float = 3e-4
     optimizer_weight_decay: float = 5e-5
     optimizer_grad_clip_norm: float = 10.0
+    scheduler_decay_lr: float | None = None  # as ilsrd's: a cosine decay to this over each run (DAgger)
 
     def __post_init__(self):
         super().__post_init__()
@@ -66,12 +68,13 @@ class VanillaBCConfig(PreTrainedConfig):
         checks.positive("optimizer_lr", self.optimizer_lr)
         checks.number("optimizer_weight_decay", self.optimizer_weight_decay, minimum=0)
         checks.positive("optimizer_grad_clip_norm", self.optimizer_grad_clip_norm)
+        validate_decay(self)
 
     def get_optimizer_preset(self):
         return adamw_preset(self)
 
-    def get_scheduler_preset(self) -> None:
-        return None  # a constant rate
+    def get_scheduler_preset(self):
+        return decay_scheduler_preset(self)
 
     def validate_features(self) -> None:
         validate_state_action_features(self, "vanilla_bc")
