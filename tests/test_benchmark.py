@@ -75,20 +75,58 @@ def test_bad_arguments_are_clear_errors(argv, match, capsys):
     assert match in capsys.readouterr().err
 
 
-def test_ablation_trains_and_scores_a_variant(tiny_dataset, tmp_path):
+def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset, tmp_path):
+    """Two variants for one seed through the real CLIs: the base (trained and its DAgger round),
+    the zero target (the same), and an inference-time variant on the base's final checkpoint;
+    the dataset is copied per run and the original never grows; a rerun recomputes nothing; other
+    settings are refused."""
     from conftest import BIN, ENV, REPO, run
 
+    from lerobot_ilsrd.dataset_tools.provenance import dataset_digest
+
     out = tmp_path / "abl"
-    run([BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, "--repo-id", REPO, "--variants",
-         "Zero Initial Target", "--steps", "2", "--initial-states", "1", "--episode-steps", "30",
-         "--output-dir", out], cwd=tmp_path)  # the default config is found outside the checkout
-    text = (out / "ablation.md").read_text()
-    assert "| Zero Initial Target |" in text
-    cfg = json.loads((out / "zero_initial_target" / "train" / "checkpoints" / "last" / "pretrained_model"
-                      / "config.json").read_text())
-    assert cfg["decoder_target"] == "zero"
+    before = dataset_digest(tiny_dataset)
     argv = [BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, "--repo-id", REPO, "--variants",
-            "Zero Initial Target", "--steps", "3", "--initial-states", "1", "--episode-steps", "30", "--output-dir", out]
+            "Zero Initial Target,w/o temporal aggregation", "--seeds", "7", "--steps", "2", "--dagger-rounds", "1",
+            "--dagger-rollouts", "1", "--label-every", "20", "--segment-steps", "5", "--dagger-train-steps", "2",
+            "--batch-size", "4", "--episodes", "2", "--episode-steps", "30", "--workers", "1", "--output-dir", out]
+    run(argv, cwd=tmp_path)  # the default config is found outside the checkout
+    text = (out / "ablation.md").read_text()
+    assert "| Zero Initial Target | " in text
+    assert "| w/o temporal aggregation |" in text and "1 DAgger rounds" in text
+    assert dataset_digest(tiny_dataset) == before
+    zero = out / "zero_initial_target" / "seed_7"
+    cfg = json.loads((zero / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert cfg["decoder_target"] == "zero"
+    rounds = json.loads((zero / "dagger" / "dagger.json").read_text())["rounds"]
+    assert [r["round"] for r in rounds] == [1] and rounds[0]["segments"] > 0  # no validation: no round 0
+    assert dataset_digest(zero / "dataset") != before  # DAgger grew the run's own copy
+    derived = json.loads((out / "w_o_temporal_aggregation" / "seed_7" / "pretrained_model" / "config.json").read_text())
+    assert derived["temporal_aggregation"] is False and derived["n_action_steps"] is None
+    base_final = out / "il_srd__ours" / "seed_7" / "dagger" / "round_01" / "checkpoints" / "last" / "pretrained_model"
+    assert (base_final / "model.safetensors").read_bytes() == (
+        out / "w_o_temporal_aggregation" / "seed_7" / "pretrained_model" / "model.safetensors").read_bytes()
+    summary = json.loads((out / "ablation.json").read_text())["summaries"]
+    assert summary["Zero Initial Target"]["episodes"] == {"7": 2}
+    episodes = {p: p.read_text().count("\n") for p in out.rglob("episodes.jsonl")}
+    assert len(episodes) == 2 and set(episodes.values()) == {2}
+    run(argv, cwd=tmp_path)  # resumed: nothing trained or evaluated again
+    assert {p: p.read_text().count("\n") for p in out.rglob("episodes.jsonl")} == episodes
+    argv[argv.index("--steps") + 1] = "3"
     again = subprocess.run([str(a) for a in argv], cwd=tmp_path, env=ENV, capture_output=True,
                            text=True, timeout=300)
-    assert again.returncode != 0 and "trained with other steps" in again.stderr  # never mixed with the 2-step one
+    assert again.returncode != 0 and "made with other steps" in again.stderr  # never mixed with the 2-step one
+
+
+def test_ablation_summary_is_mean_and_spread_over_seeds():
+    from lerobot_ilsrd.benchmark import ablation
+
+    def ep(success, ttp, cs):
+        return {"success": success, "ttp": ttp, "trp": 0.0, "sec": 1.0, "esr": -1.0, "cs": cs, "dock_step": None}
+
+    s = ablation.variant_summary({1: [ep(True, 0.1, 10), ep(False, 0.3, None)], 2: [ep(True, 0.5, None)] * 2})
+    assert s["docked"] == {1: 1, 2: 2} and s["pooled_rate"] == 0.75
+    assert s["ttp"]["mean"] == pytest.approx(0.35) and s["ttp"]["std"] == pytest.approx(0.15)
+    assert s["cs"] == {"mean": 10.0, "std": 0.0, "seeds": 1}  # seed 2 never settles
+    row = ablation.table({"X": s}).splitlines()[-1]
+    assert row.startswith("| X | 1/2, 2/2 | 75% [") and "10 ± 0 (1 seeds)" in row

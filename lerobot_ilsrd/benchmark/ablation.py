@@ -1,11 +1,24 @@
-"""`ilsrd-ablation`: train and evaluate the paper's Table 4 variants from one command.
+"""`ilsrd-ablation`: the paper's Table 4 in closed loop — every variant trained with one recipe
+(`lerobot-train`, then `ilsrd-dagger` rounds) for every training seed, scored on held-out seeds.
 
-Each variant is the base `lerobot-train` config plus `--policy.*` overrides: chunk lengths,
-the zero and learnable decoder targets, and no temporal aggregation. Every variant is trained
-with `lerobot-train` and scored by the benchmark on the `paper` protocol. A rerun reuses a
-variant's checkpoint only if it was trained from the same base config, overrides, steps and
-dataset (``<variant>/variant.json``; other settings are refused), and its episodes only under
-the benchmark's keys (same checkpoint digest and protocol).
+Variants (`PRESETS[--preset]`):
+
+* trained: the base config with `--policy.*` overrides (chunk lengths, the zero and learnable
+  decoder targets, P_ADT at the decoder input as the paper writes it), and Vanilla BC from its
+  own preset given the same budget and DAgger rounds (what DAgger buys without the architecture);
+* inference-time: the base variant's final checkpoint of each seed with its aggregation rule
+  changed in ``config.json`` — without temporal aggregation (chunks executed open loop) and the
+  other sign of κ (the paper's oldest-first exp(−i/horizon) against the CPU preset's newest-first
+  κ = −0.1) — the same weights, another rule at run time.
+
+Per variant and seed, in ``<output-dir>/<variant>/seed_<s>/``: ``run.json`` (the settings it
+was run with: a rerun with others is refused), ``dataset/`` (a copy of ``--dataset-root`` that
+DAgger grows; the original is never written), ``train/``, ``dagger/``, the evaluation's
+``episodes.jsonl`` and trajectories (the benchmark's keys). Every stage resumes: a finished
+training is reused, an interrupted one is run again, DAgger and the evaluation resume on their
+own keys. Writes ``ablation.md`` and ``ablation.json``: per variant the docked count of each
+seed, pooled with its 95 % interval, and CS, SEC, ATTP, ATRP, ESR as mean ± std over the seeds'
+means.
 """
 
 from __future__ import annotations
@@ -15,27 +28,55 @@ import json
 import shutil
 import subprocess
 import sys
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 
+import numpy as np
+
+from ..controllers.registry import controller_for_checkpoint
+from ..dataset_tools import seeds
+from ..dataset_tools.provenance import checkpoint_digest, dataset_digest, write_atomic
+from ..envs import metrics
 from ..envs.task import EPISODE_STEPS
-from ..dataset_tools.provenance import dataset_digest, write_atomic
-from ..lerobot_cli import FINAL_CHECKPOINT, lerobot_train, offline_env
+from ..lerobot_cli import FINAL_CHECKPOINT, command, lerobot_train, offline_env
 from ..presets import preset_path
-from . import report
-from .protocols import make_protocol
+from .protocols import HELDOUT_SEED, make_protocol
 from .run import evaluate, load_done
 
-# name -> --policy.* overrides. "cpu" scales the paper's chunk lengths (100…600 steps at stride
-# 1) to strided chunks a CPU can train: the same spans in seconds at a fifth of the tokens.
-_TARGETS_AND_AGGREGATION = {
-    "Zero Initial Target": {"decoder_target": "zero"},
-    "Learnable Target": {"decoder_target": "learnable"},
-    "w/o temporal aggregation": {"temporal_aggregation": "false"},
-    "IL-SRD (ours)": {},
-}
-PRESETS: dict[str, dict[str, dict[str, str]]] = {
-    preset: {**{f"IL-SRD({n})": {"chunk_size": str(n)} for n in chunks}, **_TARGETS_AND_AGGREGATION}
-    for preset, chunks in (("cpu", (5, 10, 30)), ("paper", (100, 200, 400, 600)))
+BASE = "IL-SRD (ours)"
+
+
+@dataclass(frozen=True)
+class Variant:
+    """`overrides`: `--policy.*` values (trained) or config.json fields (`inference_only`: set on
+    the base variant's final checkpoints); `config`: a preset of its own instead of the base."""
+
+    overrides: dict = field(default_factory=dict)
+    config: str | None = None
+    inference_only: bool = False
+
+
+def _preset(chunks: tuple[int, ...], base_chunk: int, other_kappa: tuple[str, float | None]) -> dict[str, Variant]:
+    kappa_name, kappa = other_kappa
+    return {
+        BASE: Variant(),
+        **{f"IL-SRD({n} knots)": Variant({"chunk_size": n}) for n in chunks if n != base_chunk},
+        "Zero Initial Target": Variant({"decoder_target": "zero"}),
+        "Learnable Target": Variant({"decoder_target": "learnable"}),
+        "P_ADT at the input (paper)": Variant({"positional_embedding": "paper"}),
+        "w/o temporal aggregation": Variant({"temporal_aggregation": False, "n_action_steps": None},
+                                            inference_only=True),
+        kappa_name: Variant({"aggregation_coeff": kappa}, inference_only=True),
+        "Vanilla BC + DAgger": Variant(config="vanilla_bc_cpu"),
+    }
+
+
+# "cpu": chunks of 2-60 knots 5 steps apart (6-296 steps, 0.6-30 s) around the preset's 20;
+# "paper": the paper's own lengths at stride 1.
+PRESETS: dict[str, dict[str, Variant]] = {
+    "cpu": _preset((2, 5, 20, 60), 20, ("κ oldest-first (paper: +1/horizon)", None)),
+    "paper": _preset((100, 200, 400, 500, 600), 500, ("κ newest-first (−0.1)", -0.1)),
 }
 
 
@@ -43,49 +84,128 @@ def slug(name: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in name).strip("_").lower()
 
 
-def train_variant(name: str, overrides: dict, args, out: Path) -> Path:
-    """`lerobot-train` for one variant, unless its checkpoint exists from the same base config,
-    overrides, steps and dataset (recorded in ``variant.json``); other settings are refused."""
-    checkpoint = out / "train" / FINAL_CHECKPOINT
-    settings = {"variant": name, "overrides": overrides, "steps": args.steps, "device": args.device,
-                "config": json.loads(args.config_path.read_text()), "dataset": dataset_digest(args.dataset_root)}
-    record = out / "variant.json"
+def stage(cmd: list, what: str) -> None:
+    print(f"[ablation] {what}: {' '.join(str(c) for c in cmd[1:])}", flush=True)
+    if subprocess.run([str(c) for c in cmd], env=offline_env()).returncode:
+        sys.exit(f"ilsrd-ablation: error: {what} failed (its output is above); rerun the same command to resume")
+
+
+def check_settings(run_dir: Path, settings: dict) -> None:
+    """Record `settings` in run.json, or refuse if the run there was made with others."""
+    record = run_dir / "run.json"
     if record.is_file():
         previous = json.loads(record.read_text())
         if previous != settings:
             differ = sorted(k for k in settings if previous.get(k) != settings[k])
-            sys.exit(f"ilsrd-ablation: error: {out} holds variant {name!r} trained with other {', '.join(differ)}; "
+            sys.exit(f"ilsrd-ablation: error: {run_dir} holds a run made with other {', '.join(differ)}; "
                      "use another --output-dir or remove it")
-        if (checkpoint / "model.safetensors").is_file():
-            return checkpoint
-    shutil.rmtree(out / "train", ignore_errors=True)  # an interrupted training starts again
-    out.mkdir(parents=True, exist_ok=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
     write_atomic(record, json.dumps(settings, indent=1))
-    cmd = lerobot_train(args.repo_id, args.dataset_root, out / "train", config_path=args.config_path, options={
-        "policy.device": args.device, "job_name": slug(name), **({"steps": args.steps} if args.steps else {}),
-        **{f"policy.{k}": v for k, v in overrides.items()}})
-    print(f"[ablation] training {name}: {' '.join(cmd[1:])}", flush=True)
-    if subprocess.run(cmd, env=offline_env()).returncode:
-        sys.exit(f"ilsrd-ablation: error: lerobot-train failed for variant {name!r} (its output is above)")
-    return checkpoint
 
 
-def main(argv=None) -> None:
-    import torch
+def train_run(name: str, variant: Variant, seed: int, args, run_dir: Path) -> Path:
+    """Copy the dataset, lerobot-train the variant, run the DAgger rounds; the final checkpoint."""
+    config = preset_path(variant.config) if variant.config else args.config_path
+    check_settings(run_dir, {"variant": name, "overrides": variant.overrides, "config": json.loads(config.read_text()),
+                             "seed": seed, "steps": args.steps, "recipe": args.recipe, "device": args.device,
+                             "dataset": args.dataset})
+    dataset = run_dir / "dataset"
+    if not (dataset / "meta" / "info.json").is_file():
+        shutil.rmtree(dataset, ignore_errors=True)
+        shutil.copytree(args.dataset_root, run_dir / "dataset.tmp", dirs_exist_ok=True)
+        (run_dir / "dataset.tmp").rename(dataset)
+    trained = run_dir / "train" / FINAL_CHECKPOINT
+    if not (trained / "model.safetensors").is_file():
+        shutil.rmtree(run_dir / "train", ignore_errors=True)  # an interrupted training starts again
+        stage(lerobot_train(args.repo_id, dataset, run_dir / "train", config_path=config, options={
+            "steps": args.steps, "save_freq": args.steps, "seed": seed, "policy.device": args.device,
+            "num_workers": args.num_workers, "job_name": slug(name),
+            **{f"policy.{k}": v for k, v in variant.overrides.items()}}), f"training {name}, seed {seed}")
+    if not args.dagger_rounds:
+        return trained
+    r = args.recipe
+    stage(command("ilsrd-dagger", "--dataset-root", dataset, "--repo-id", args.repo_id, "--policy-path", trained,
+                  "--output-dir", run_dir / "dagger", "--rounds", args.dagger_rounds, "--rollouts", r["rollouts"],
+                  "--rollout-steps", args.episode_steps, "--label-every", r["label_every"], "--segment-steps",
+                  r["segment_steps"], "--train-steps", r["train_steps"], "--batch-size", r["batch_size"],
+                  "--eval-episodes", 0, "--decay-lr", r["decay_lr"], "--workers", args.workers, "--num-workers",
+                  args.num_workers, "--device", args.device), f"DAgger for {name}, seed {seed}")
+    rounds = json.loads((run_dir / "dagger" / "dagger.json").read_text())["rounds"]
+    return Path([e for e in rounds if e["round"] > 0 and "checkpoint" in e][-1]["checkpoint"])
 
-    import lerobot_ilsrd  # noqa: F401
 
+def derived_checkpoint(base: Path, overrides: dict, run_dir: Path) -> Path:
+    """A copy of `base` with config.json fields set to `overrides` (the same weights)."""
+    out = run_dir / "pretrained_model"
+    if not ((run_dir / "derived_from").is_file() and (run_dir / "derived_from").read_text() == checkpoint_digest(base)):
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.copytree(base, out)
+        config = json.loads((out / "config.json").read_text())
+        config.update(overrides)
+        write_atomic(out / "config.json", json.dumps(config, indent=4))
+        write_atomic(run_dir / "derived_from", checkpoint_digest(base))
+    return out
+
+
+SUMMARY = (("cs", "CS", "{:.0f}"), ("sec", "SEC (J/step)", "{:.3f}"), ("ttp", "ATTP", "{:.3f}"),
+           ("trp", "ATRP", "{:.3f}"), ("esr", "ESR", "{:.2f}"))
+
+
+def variant_summary(per_seed: dict[int, list[dict]]) -> dict:
+    """Docked count per seed, pooled with its Wilson interval, and each metric's mean ± std over
+    the seeds' episode means (a seed without any defined value, e.g. CS never reached, is left out)."""
+    docked = {s: sum(m["success"] for m in eps) for s, eps in per_seed.items()}
+    n = sum(len(eps) for eps in per_seed.values())
+    out = {"docked": docked, "episodes": {s: len(eps) for s, eps in per_seed.items()},
+           "pooled_rate": sum(docked.values()) / n, "pooled_interval": metrics.wilson_interval(sum(docked.values()), n)}
+    for key, _, _ in SUMMARY:
+        means = [metrics.summarize(eps)[key]["mean"] for eps in per_seed.values()]
+        means = [m for m in means if m is not None and np.isfinite(m)]
+        out[key] = {"mean": float(np.mean(means)) if means else None,
+                    "std": float(np.std(means)) if means else None, "seeds": len(means)}
+    return out
+
+
+def table(summaries: dict[str, dict]) -> str:
+    lines = ["| variant | docked per seed | docked, pooled [95 % CI] | " + " | ".join(c[1] for c in SUMMARY) + " |",
+             "|---|---|---|" + "---|" * len(SUMMARY)]
+    for name, s in summaries.items():
+        per_seed = ", ".join(f"{k}/{s['episodes'][seed]}" for seed, k in s["docked"].items())
+        lo, hi = s["pooled_interval"]
+        cells = []
+        for key, _, fmt in SUMMARY:
+            m = s[key]
+            cell = "NA" if m["mean"] is None else f"{fmt.format(m['mean'])} ± {fmt.format(m['std'])}"
+            cells.append(cell if m["seeds"] in (0, len(s["docked"])) else f"{cell} ({m['seeds']} seeds)")
+        lines.append(f"| {name} | {per_seed} | {s['pooled_rate']:.0%} [{lo:.0%}, {hi:.0%}] | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="ilsrd-ablation", description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
-    p.add_argument("--dataset-root", type=Path, required=True)
+    p.add_argument("--dataset-root", type=Path, required=True, help="the recorded demonstrations (copied per run)")
     p.add_argument("--repo-id", default="local/spacecraft_docking_mpc")
     p.add_argument("--config-path", default=None,
                    help="base lerobot-train config: a file or a preset name (default ilsrd_<--preset>)")
     p.add_argument("--variants", default=None, help="comma list of variant names (default: all of the preset)")
-    p.add_argument("--steps", type=int, default=None, help="override the config's training steps")
-    p.add_argument("--runs", type=int, default=1, help="paper protocol runs per start state")
-    p.add_argument("--initial-states", type=int, default=5)
+    p.add_argument("--seeds", default="1000,2000", help="comma list of training seeds (lerobot-train --seed)")
+    p.add_argument("--steps", type=int, default=5000, help="lerobot-train steps of every trained variant")
+    p.add_argument("--dagger-rounds", type=int, default=3, help="0: no DAgger")
+    p.add_argument("--dagger-rollouts", type=int, default=20)
+    p.add_argument("--label-every", type=int, default=50)
+    p.add_argument("--segment-steps", type=int, default=50)
+    p.add_argument("--dagger-train-steps", type=int, default=1500)
+    p.add_argument("--dagger-decay-lr", type=float, default=1e-5)
+    p.add_argument("--batch-size", type=int, default=64, help="DAgger fine-tunes' batch size")
+    p.add_argument("--protocol", choices=("heldout", "paper"), default="heldout")
+    p.add_argument("--episodes", type=int, default=20, help="heldout: episodes per run")
+    p.add_argument("--seed", type=int, default=HELDOUT_SEED, help="heldout: first seed (the test range)")
+    p.add_argument("--runs", type=int, default=1, help="paper protocol: runs per start state")
+    p.add_argument("--initial-states", type=int, default=5, help="paper protocol: start states")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
+    p.add_argument("--workers", type=int, default=2, help="expert processes of the DAgger labelling")
+    p.add_argument("--num-workers", type=int, default=0, help="lerobot-train data-loading workers")
     p.add_argument("--device", default="cpu")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/ablation"))
     args = p.parse_args(argv)
@@ -95,26 +215,79 @@ def main(argv=None) -> None:
         p.error(f"--config-path: {e}")
     variants = PRESETS[args.preset]
     if args.variants:
-        wanted = [v.strip() for v in args.variants.split(",")]
+        wanted = [v.strip() for v in args.variants.split(",") if v.strip()]
         unknown = [v for v in wanted if v not in variants]
-        if unknown:
+        if unknown or not wanted:
             p.error(f"--variants: unknown {unknown}; the {args.preset} preset has {list(variants)}")
         variants = {v: variants[v] for v in wanted}
+    args.variants = variants
+    try:
+        args.seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--seeds must be a comma list of integers, got {args.seeds!r}")
+    if not args.seeds or len(set(args.seeds)) != len(args.seeds) or min(args.seeds) < 0:
+        p.error(f"--seeds must be distinct integers >= 0, got {args.seeds}")
+    for name in ("steps", "dagger_rollouts", "label_every", "segment_steps", "dagger_train_steps", "batch_size",
+                 "episodes", "runs", "initial_states", "episode_steps", "workers"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("dagger_rounds", "num_workers"):
+        if getattr(args, name) < 0:
+            p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if not (np.isfinite(args.dagger_decay_lr) and args.dagger_decay_lr >= 0):
+        p.error(f"--dagger-decay-lr must be finite and >= 0, got {args.dagger_decay_lr}")
+    if args.protocol == "heldout":
+        try:
+            seeds.check("test", args.seed, args.episodes)
+        except ValueError as e:
+            p.error(str(e))
     if not (args.dataset_root / "meta" / "info.json").is_file():
         p.error(f"--dataset-root {args.dataset_root} is not a LeRobot dataset (no meta/info.json)")
-    if args.steps is not None and args.steps < 1:
-        p.error(f"--steps must be >= 1, got {args.steps}")
-    torch.set_num_threads(1)
+    args.dataset = dataset_digest(args.dataset_root)
+    args.recipe = {"rounds": args.dagger_rounds, "rollouts": args.dagger_rollouts, "label_every": args.label_every,
+                   "segment_steps": args.segment_steps, "train_steps": args.dagger_train_steps,
+                   "batch_size": args.batch_size, "decay_lr": args.dagger_decay_lr}
+    return args
 
-    protocol = make_protocol("paper", initial_states=args.initial_states, runs=args.runs)
-    rows = {}
-    for name, overrides in variants.items():
-        out = args.output_dir / slug(name)
-        checkpoint = train_variant(name, overrides, args, out)
-        rows[name] = [r["metrics"] for r in evaluate("ilsrd", checkpoint, protocol, out, args.episode_steps, 25,
-                                                     load_done(out))]
-    text = f"# Ablation ({args.preset} preset, paper protocol)\n\n{report.table(rows)}\n"
-    (args.output_dir / "ablation.md").write_text(text)
+
+def main(argv=None) -> None:
+    import lerobot_ilsrd  # noqa: F401
+
+    args = parse_args(argv)
+    out = args.output_dir.resolve()
+    protocol = make_protocol(args.protocol, initial_states=args.initial_states, runs=args.runs, episodes=args.episodes,
+                             seed=args.seed)
+    finals: dict[int, Path] = {}  # the base variant's final checkpoint per seed
+    order = sorted(args.variants, key=lambda v: (v != BASE, args.variants[v].inference_only))
+    results: dict[str, dict[int, list[dict]]] = {}
+    for name in order:
+        variant = args.variants[name]
+        results[name] = {}
+        for seed in args.seeds:
+            run_dir = out / slug(name) / f"seed_{seed}"
+            if variant.inference_only:
+                if seed not in finals:
+                    finals[seed] = train_run(BASE, PRESETS[args.preset][BASE], seed, args, out / slug(BASE) / f"seed_{seed}")
+                checkpoint = derived_checkpoint(finals[seed], variant.overrides, run_dir)
+            else:
+                checkpoint = train_run(name, variant, seed, args, run_dir)
+                if name == BASE:
+                    finals[seed] = checkpoint
+            rows = evaluate(controller_for_checkpoint(checkpoint), checkpoint, protocol, run_dir, args.episode_steps,
+                            25, load_done(run_dir))
+            results[name][seed] = [r["metrics"] for r in rows]
+    summaries = {name: variant_summary(results[name]) for name in args.variants}
+    what = (f"{args.episodes} held-out episodes (seeds {args.seed}-{args.seed + args.episodes - 1})"
+            if args.protocol == "heldout" else f"the paper protocol ({args.initial_states} starts × {args.runs} runs)")
+    text = (f"# Ablation ({args.preset} preset)\n\nGenerated {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. Each "
+            f"trained variant: {args.steps} lerobot-train steps, then {args.dagger_rounds} DAgger rounds "
+            f"(`{json.dumps(args.recipe)}`), training seeds {args.seeds}; scored on {what} of {args.episode_steps} "
+            f"steps, docked judged at the final state; metrics are mean ± std over the seeds' means. Inference-time "
+            f"variants reuse the {BASE} checkpoints.\n\n{table(summaries)}\n")
+    write_atomic(out / "ablation.md", text)
+    write_atomic(out / "ablation.json", json.dumps({"settings": {k: str(v) if isinstance(v, Path) else v for k, v in
+                                                                 vars(args).items() if k != "variants"},
+                                                    "variants": list(args.variants), "summaries": summaries}, indent=1))
     print(text)
 
 
