@@ -258,7 +258,7 @@ def main(argv=None) -> None:
     protocol = make_protocol(args.protocol, initial_states=args.initial_states, runs=args.runs, episodes=args.episodes,
                              seed=args.seed)
     finals: dict[int, Path] = {}  # the base variant's final checkpoint per seed
-    order = sorted(args.variants, key=lambda v: (v != BASE, args.variants[v].inference_only))
+    order = sorted(args.variants, key=lambda v: (v != BASE, not args.variants[v].inference_only))  # cheap ones first
     results: dict[str, dict[int, list[dict]]] = {}
     for name in order:
         variant = args.variants[name]
