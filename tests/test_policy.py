@@ -299,7 +299,7 @@ def test_the_paper_preset_is_table_1_and_section_3_3():
     """configs/ilsrd_paper.json against the paper's Table 1 (chunk 500, batch 256, 400 steps of
     AdamW at lr 7e-4 and wd 5e-5, 4 heads, 3 CVAE-encoder and 4 decoder layers) and §3.3 (state
     targets, memory [φ_z, ψ_s] fed to the decoder directly, the raw state embedded, Y = ψ_s +
-    P_ADT, κ = 1/n, losses on normalised and physical values)."""
+    P_ADT, κ = 1/n with the weights normalised over all n, losses on normalised and physical values)."""
     import json
 
     from lerobot_ilsrd.presets import preset_path
@@ -313,4 +313,5 @@ def test_the_paper_preset_is_table_1_and_section_3_3():
         (7e-4, 5e-5, "AdamWConfig")
     assert cfg.decoder_target == "anchored" and cfg.positional_embedding == "paper"
     assert not cfg.multiscale_features and cfg.temporal_aggregation and cfg.kappa == 1 / 500
+    assert not cfg.aggregation_renormalize  # w̃_i = w_i / Σ_{j=1..n} w_j also while fewer than n chunks exist
     assert cfg.physical_loss_weight > 0 and cfg.normalized_state_loss_weight > 0 and cfg.use_vae
