@@ -100,10 +100,13 @@ def plot(sweep: Sweep, summaries: dict[str, dict[float, dict]], path: Path, titl
         ax_ttp.plot(x, [q["attp"] for q in p], marker="o", label=label)
     ax_rate.set(xlabel=sweep.label, ylabel="docked at the final state", ylim=(-0.03, 1.03))
     ax_ttp.set(xlabel=sweep.label, ylabel="ATTP (m + m/s), log scale", yscale="log")
-    if sweep.nominal == 0 and x[-1] / max(min(v for v in x if v > 0), 1e-12) >= 10:
-        for ax in (ax_rate, ax_ttp):
-            ax.set_xscale("symlog", linthresh=min(v for v in x if v > 0))
+    positive = [v for v in x if v > 0]
+    spread = min(x) >= 0 and positive and max(x) / min(positive) >= 10  # levels spanning decades from 0
     for ax in (ax_rate, ax_ttp):
+        if spread:
+            ax.set_xscale("symlog", linthresh=min(positive))
+            ax.set_xlim(-0.1 * min(positive), 1.1 * max(x))
+        ax.set_xticks(x, [f"{v:g}" for v in x])
         ax.axvline(sweep.nominal, color="grey", lw=0.8, ls=":")
         ax.grid(alpha=0.3)
     ax_rate.legend()
