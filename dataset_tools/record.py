@@ -4,6 +4,9 @@ Each episode (or group of short episodes) is recorded by a worker into its own s
 LeRobotDataset under ``<root>.parts/<key>`` (e.g. ``seed-000007``; finalized, then renamed into
 place: a part either exists whole or not at all), and the parts are merged into ``<root>`` with
 LeRobot's `aggregate_datasets`. ``--resume`` merges what is there with what is still to record.
+With ``--workers`` > 1 the parts are recorded by worker tasks (``--backend local``: processes
+here; ``ray``: Ray tasks, `lerobot_ilsrd.parallel`), each in its own scratch directory, and come
+back to the recorder as bytes: the workers need no filesystem shared with ``<root>``.
 
 Per-episode metadata (seed, initial state, solver failures, status, docking, CS, SEC, the
 settings digest, ...) is kept beside LeRobot's own files in ``meta/ilsrd_episodes.jsonl``, one
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import io
 import json
 import logging
 import os
@@ -35,15 +39,14 @@ import re
 import shutil
 import signal
 import sys
-import threading
-import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
+import tarfile
+import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .. import parallel
 from ..envs import dynamics as dyn
 from . import seeds
 from ..envs import metrics
@@ -218,6 +221,31 @@ def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: P
     (tmp / EPISODES_FILE).write_text("".join(json.dumps(m) + "\n" for m in metas))
     os.replace(tmp, part_dir)
     return metas
+
+
+def record_part_files(jobs: list[EpisodeJob], settings: RecordingSettings, repo_id: str, position: int = 0,
+                      scratch: str | None = None) -> tuple[list[dict], bytes]:
+    """`record_part` in a scratch directory of the worker's own, removed after: a ``.tmp`` one in
+    `scratch` (the recorder's ``<root>.parts``: a run that finishes removes it, with whatever a
+    killed worker left there) if this machine has that directory, else in its temp dir.
+    Returns the episodes' metadata and the part's files as an uncompressed tar, for `store_part`."""
+    where = scratch if scratch and os.path.isdir(scratch) else None
+    with tempfile.TemporaryDirectory(prefix=f"{jobs[0].key}.", suffix=".tmp", dir=where) as tmp:
+        part = Path(tmp) / jobs[0].key
+        metas = record_part(jobs, settings, part, repo_id, position)
+        buffer = io.BytesIO()
+        with tarfile.open(fileobj=buffer, mode="w") as tar:
+            tar.add(part, arcname=".")
+        return metas, buffer.getvalue()
+
+
+def store_part(files: bytes, part_dir: Path) -> None:
+    """Unpack a part from `record_part_files` at `part_dir` (under a ``.tmp`` name, renamed once whole)."""
+    tmp = part_dir.with_name(part_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    with tarfile.open(fileobj=io.BytesIO(files)) as tar:
+        tar.extractall(tmp, filter="data")
+    os.replace(tmp, part_dir)
 
 
 class _ExecutionNoise:
@@ -492,10 +520,11 @@ def load_settings(root: Path) -> RecordingSettings:
 
 # --------------------------------------------------------------------------- orchestration
 def record(repo_id: str, root: Path, num_episodes: int, seed: int, settings: RecordingSettings,
-           workers: int = 1, resume: bool = False, coverage_episodes: int = 0, part_frames: int = PART_FRAMES) -> int:
+           workers: int = 1, resume: bool = False, coverage_episodes: int = 0, part_frames: int = PART_FRAMES,
+           backend: str = "local", ray_address: str | None = None) -> int:
     """Record until the episodes for seeds seed … seed+num_episodes−1 (the paper's starts) and
     `coverage_episodes` coverage episodes (seeds from `seed` too) all exist; returns the
-    dataset's episode count."""
+    dataset's episode count. `backend`, `ray_address`: where the workers run (`lerobot_ilsrd.parallel`)."""
     with root_lock(root):
         recover(root)
         if root.exists() and not resume:
@@ -509,26 +538,26 @@ def record(repo_id: str, root: Path, num_episodes: int, seed: int, settings: Rec
         check(root, settings)
         # Episodes are grouped into parts of about `part_frames` frames: merging costs ~2 s a part.
         n = _run_jobs(repo_id, root, seed_jobs(seed, num_episodes), settings, workers,
-                      group=max(1, part_frames // settings.episode_steps))
+                      max(1, part_frames // settings.episode_steps), backend, ray_address)
         if coverage_episodes:
             n = _run_jobs(repo_id, root, coverage_jobs(seed, coverage_episodes, settings), settings, workers,
-                          group=max(1, part_frames // settings.coverage_steps))
+                          max(1, part_frames // settings.coverage_steps), backend, ray_address)
     return n
 
 
 def run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: RecordingSettings,
-             workers: int = 1, group: int = 1) -> int:
+             workers: int = 1, group: int = 1, backend: str = "local", ray_address: str | None = None) -> int:
     """Record the jobs not yet in `root` (or its parts), `group` episodes per part, and merge;
     returns the episode count. Parts are the unit of loss on a kill and of merge cost (about
     a second each), so short episodes (expert relabelling) are best grouped."""
     with root_lock(root):
         recover(root)
         check(root, settings)
-        return _run_jobs(repo_id, root, jobs, settings, workers, group)
+        return _run_jobs(repo_id, root, jobs, settings, workers, group, backend, ray_address)
 
 
 def _run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: RecordingSettings,
-              workers: int = 1, group: int = 1) -> int:
+              workers: int = 1, group: int = 1, backend: str = "local", ray_address: str | None = None) -> int:
     """`run_jobs` once the lock is held and the root checked."""
     from tqdm import tqdm
 
@@ -538,13 +567,13 @@ def _run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: Record
     groups = [todo[i:i + group] for i in range(0, len(todo), group)]
     overall = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes", unit="ep")
     try:
-        if workers == 1:
+        if workers == 1 and backend == "local":
             for g in groups:
                 metas = record_part(g, settings, parts_dir(root) / g[0].key, repo_id)
                 overall.update(len(metas))
                 overall.set_postfix(docked=metas[-1]["docked"])
         else:
-            _record_in_pool(groups, settings, root, repo_id, workers, overall)
+            _record_in_workers(groups, settings, root, repo_id, workers, overall, backend, ray_address)
         overall.close()
         n = merge(root, repo_id)
     except KeyboardInterrupt:
@@ -560,57 +589,28 @@ def _run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: Record
     return n
 
 
-def _worker_init(recorder_pid: int) -> None:
-    """Pool workers leave Ctrl-C to the recorder and die with it, even when it is killed -9
-    (they would otherwise go on recording, reparented, and block forever on their results)."""
-    from tqdm import tqdm
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # tqdm's default lock is a multiprocessing one (a process's own, with spawn) that a killed
-    # worker leaves registered: the resource tracker would warn of a "leaked semaphore".
-    tqdm.set_lock(threading.RLock())
-
-    def watchdog():
-        while os.getppid() == recorder_pid:
-            time.sleep(0.2)
-        os._exit(1)
-
-    threading.Thread(target=watchdog, daemon=True).start()
-
-
-def _record_in_pool(groups, settings, root, repo_id, workers, overall) -> None:
-    """Parts in `workers` processes; a pool broken by a killed worker is restarted once per
-    lost part (the parts in flight are recorded again from their seeds). Ctrl-C drops the
-    parts in flight and the queue at once."""
-    import multiprocessing as mp
-
+def _record_in_workers(groups, settings, root, repo_id, workers, overall, backend, ray_address) -> None:
+    """Parts recorded by `workers` tasks (`parallel.run_tasks`), each stored in ``<root>.parts``
+    as it arrives; when a worker dies, the parts in flight are recorded again from their seeds
+    (once each). Ctrl-C drops the parts in flight and the queue at once."""
     remaining = list(groups)
     retries = {g[0].key: 1 for g in groups}
     while remaining:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init, initargs=(os.getpid(),)) as pool:
-            try:
-                futures = {pool.submit(record_part, g, settings, parts_dir(root) / g[0].key, repo_id,
-                                       1 + i % workers): g for i, g in enumerate(remaining)}
-                for fut in as_completed(futures):
-                    metas = fut.result()
-                    remaining.remove(futures[fut])
-                    overall.update(len(metas))
-                    overall.set_postfix(docked=metas[-1]["docked"])
-            except BrokenProcessPool:
-                lost = [g for g in remaining if g[0].key not in completed_parts(root)]
-                for g in lost:
-                    retries[g[0].key] -= 1
-                    if retries[g[0].key] < 0:
-                        raise RuntimeError(f"part {g[0].key} killed its worker twice; giving up") from None
-                remaining = lost
-                tqdm_write(f"a worker died; re-recording {len(lost)} part(s) in flight")
-            except KeyboardInterrupt:
-                processes = list(pool._processes.values())  # no public way before Python 3.14's kill_workers()
-                pool.shutdown(wait=False, cancel_futures=True)
-                for proc in processes:
-                    proc.kill()
-                raise
+        batch = remaining
+        tasks = [(g, settings, repo_id, 1 + i % workers, str(parts_dir(root))) for i, g in enumerate(batch)]
+        try:
+            for i, (metas, files) in parallel.run_tasks(record_part_files, tasks, workers, backend, ray_address):
+                store_part(files, parts_dir(root) / batch[i][0].key)
+                overall.update(len(metas))
+                overall.set_postfix(docked=metas[-1]["docked"])
+            remaining = []
+        except parallel.WorkerLost:
+            remaining = [g for g in batch if g[0].key not in completed_parts(root)]
+            for g in remaining:
+                retries[g[0].key] -= 1
+                if retries[g[0].key] < 0:
+                    raise RuntimeError(f"part {g[0].key} killed its worker twice; giving up") from None
+            tqdm_write(f"a worker died; re-recording {len(remaining)} part(s) in flight")
 
 
 def tqdm_write(msg: str) -> None:
@@ -636,7 +636,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed+i (coverage episode i: "
                    "1,000,000+seed+i; see lerobot_ilsrd.dataset_tools.seeds)")
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--workers", type=int, default=1, help="episodes (parts) recorded at a time")
+    parallel.add_arguments(p, "the parts are recorded")
     p.add_argument("--expert", choices=EXPERTS, default="mpc")
     p.add_argument("--obs-noise-std", type=float, default=0.0, help="sensor noise std on every state component")
     p.add_argument("--action-noise-std", type=float, nargs=2, default=(0.0, 0.0), metavar=("THRUST", "TORQUE"),
@@ -661,6 +662,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resume", action="store_true", help="continue an existing root to --num-episodes")
     p.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
     args = p.parse_args(argv)
+    parallel.check_arguments(p, args)
     for name in ("obs_noise_std", "action_noise_std", "separation_range", "max_initial_rate", "coverage_range",
                  "max_initial_speed"):
         if not np.isfinite(getattr(args, name)).all():
@@ -720,7 +722,7 @@ def main(argv=None) -> None:
     args = parse_args(argv)
     try:
         n = record(args.repo_id, args.root, args.num_episodes, args.seed, args.settings, args.workers, args.resume,
-                   args.coverage_episodes, args.part_frames)
+                   args.coverage_episodes, args.part_frames, args.backend, args.ray_address)
     except (OSError, ValueError, RuntimeError) as e:  # bad root, damaged file, locked root, worker crash
         sys.exit(f"ilsrd-record: error: {e}")
     except KeyboardInterrupt:

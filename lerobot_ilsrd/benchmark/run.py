@@ -27,7 +27,7 @@ from ..dataset_tools import seeds
 from ..envs import metrics
 from ..envs.rollout import Trajectory, rollout, rollout_batch
 from . import report
-from ..controllers.registry import CONTROLLERS, checkpoint_type, make_controller
+from ..controllers.registry import CONTROLLERS, make_controller, parse_checkpoints
 from .protocols import HELDOUT_SEED, PROTOCOLS, Episode, Protocol, make_protocol
 
 EPISODES_FILE = "episodes.jsonl"
@@ -63,7 +63,8 @@ _WORKER_SETUP: dict = {}  # in a pool worker: (controller, protocol, steps, chec
 
 def _episode_in_worker(name: str, checkpoint: Path | None, protocol: Protocol, episode_steps: int,
                        episode: Episode) -> Trajectory:
-    """One episode in a pool worker (its env and controller are built once per worker)."""
+    """One episode in a worker process, local or Ray (its env and controller are built once per
+    worker; a checkpoint must be readable at the same path there)."""
     import lerobot_ilsrd  # noqa: F401  (registers the env in a spawned worker)
 
     key = (name, str(checkpoint), protocol.name, json.dumps(protocol.env_kwargs, sort_keys=True), episode_steps)
@@ -75,30 +76,27 @@ def _episode_in_worker(name: str, checkpoint: Path | None, protocol: Protocol, e
 
 
 def _unbatched_rollouts(name: str, checkpoint: Path | None, protocol: Protocol, episode_steps: int,
-                        episodes: list[Episode], workers: int, env, controller):
-    """(episode, trajectory) as each finishes: here, or over `workers` spawned processes."""
-    if workers == 1:
+                        episodes: list[Episode], workers: int, env, controller, backend: str = "local",
+                        ray_address: str | None = None):
+    """(episode, trajectory) as each finishes: here, or over `workers` worker tasks of `backend`
+    (`parallel.run_tasks`: on Ctrl-C or a failed episode the finished ones are saved, the rest dropped)."""
+    if workers == 1 and backend == "local":
         for episode in episodes:
             yield episode, rollout(env, controller, **episode.reset_kwargs())
         return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from .. import parallel
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(_episode_in_worker, name, checkpoint, protocol, episode_steps, e): e for e in episodes}
-        try:
-            for future in as_completed(futures):
-                yield futures[future], future.result()
-        except BaseException:  # Ctrl-C or a failed episode: finished episodes are saved, the rest dropped
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+    tasks = [(name, checkpoint, protocol, episode_steps, e) for e in episodes]
+    for i, traj in parallel.run_tasks(_episode_in_worker, tasks, workers, backend, ray_address):
+        yield episodes[i], traj
 
 
 def evaluate(name: str, checkpoint: Path | None, protocol: Protocol, out: Path, episode_steps: int,
-             batch_size: int, done: dict, workers: int = 1) -> list[dict]:
+             batch_size: int, done: dict, workers: int = 1, backend: str = "local",
+             ray_address: str | None = None) -> list[dict]:
     """Run the protocol's episodes for one controller that are not in `done` (batched when it
-    can, else over `workers` processes; `done` is updated); returns all its rows in protocol
-    order, with their `index` in it."""
+    can, else over `workers` processes of `backend`, `lerobot_ilsrd.parallel`; `done` is
+    updated); returns all its rows in protocol order, with their `index` in it."""
     from tqdm import tqdm
 
     digest = None if checkpoint is None else checkpoint_digest(checkpoint)
@@ -120,7 +118,7 @@ def evaluate(name: str, checkpoint: Path | None, protocol: Protocol, out: Path, 
         else:
             def finished():
                 return _unbatched_rollouts(name, checkpoint, protocol, episode_steps, todo, min(workers, len(todo)),
-                                           env, controller)
+                                           env, controller, backend, ray_address)
         for episode, traj in finished():
             key = keys[episode.index]
             done[key] = save_episode(out, key, settings[episode.index], traj, task)
@@ -151,7 +149,10 @@ def write_outputs(out: Path, protocols: list[Protocol], rows: dict[str, dict[str
     sections.append("## The paper's numbers, for comparison\n\n" + report.paper_table() + "\n\n"
                     "SEC is the stepwise work of the applied wrench (J per step); `SEC inv. dyn.` recovers the "
                     "wrench from the states by central differences, as the paper does for state-predicting "
-                    "policies. CS is NA where an episode never settles (see `metrics.convergence_step`).\n")
+                    "policies. CS is the first step of a 20-step window whose mean error to the final state is "
+                    "<= 0.05 (NA where an episode never settles: `metrics.convergence_step`); `CS argmin` reads the "
+                    "paper's sentence literally, the window of minimum mean error, which is the last one (T - 19) "
+                    "on any trajectory still moving at its end.\n")
     text = "\n".join(sections)
     write_atomic(out / "report.md", text)
     episodes = [r for by_name in rows.values() for eps in by_name.values() for r in eps]
@@ -161,6 +162,8 @@ def write_outputs(out: Path, protocols: list[Protocol], rows: dict[str, dict[str
 
 
 def parse_args(argv=None) -> argparse.Namespace:
+    from .. import parallel
+
     p = argparse.ArgumentParser(prog="ilsrd-benchmark", description=__doc__.split("\n\n")[0])
     p.add_argument("--controllers", default="mpc,pid", help=f"comma list of {','.join(CONTROLLERS)}")
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
@@ -179,8 +182,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=25, help="envs stepped together for learned policies")
     p.add_argument("--workers", type=int, default=1,
                    help="processes for controllers that act on one env at a time (MPC, PID, PD, SAC, D4PG)")
+    parallel.add_arguments(p, "the episodes of those controllers")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/benchmark"))
     args = p.parse_args(argv)
+    parallel.check_arguments(p, args)
     args.controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     args.protocols = [c.strip() for c in args.protocols.split(",") if c.strip()]
     for kind, names, known in (("controller", args.controllers, CONTROLLERS),
@@ -190,26 +195,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         for c in names:
             if c not in known:
                 p.error(f"--{kind}s: unknown {kind} {c!r}; choose from {','.join(known)}")
-    checkpoints = {}
-    for item in args.checkpoint:
-        name, sep, path = item.partition("=")
-        if not sep or name not in CONTROLLERS or not CONTROLLERS[name].needs_checkpoint:
-            learned = [n for n, spec in CONTROLLERS.items() if spec.needs_checkpoint]
-            p.error(f"--checkpoint must be NAME=PATH with NAME in {','.join(learned)}, got {item!r}")
-        if not Path(path).exists():
-            p.error(f"--checkpoint {name}: {path} does not exist")
-        try:
-            found = checkpoint_type(Path(path))
-        except ValueError as e:
-            p.error(f"--checkpoint {name}: {e}")
-        if found != CONTROLLERS[name].checkpoint_type:
-            p.error(f"--checkpoint {name}={path}: a {found!r} checkpoint, but {name} ({CONTROLLERS[name].label}) "
-                    f"needs type {CONTROLLERS[name].checkpoint_type!r}")
-        checkpoints[name] = Path(path)
-    for c in args.controllers:
-        if CONTROLLERS[c].needs_checkpoint and c not in checkpoints:
-            p.error(f"controller {c!r} needs --checkpoint {c}=PATH")
-    args.checkpoints = checkpoints
+    try:
+        args.checkpoints = parse_checkpoints(args.checkpoint, args.controllers)
+    except ValueError as e:
+        p.error(str(e))
     for name in ("initial_states", "runs", "episodes", "episode_steps", "batch_size", "workers"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -241,9 +230,15 @@ def main(argv=None) -> None:
     protocols = [make_protocol(name, initial_states=args.initial_states, runs=args.runs, episodes=args.episodes,
                                seed=args.seed, noise_scale=args.noise_scale, mass_factor=args.mass_factor,
                                inertia_factor=args.inertia_factor) for name in args.protocols]
-    rows = {protocol.name: {name: evaluate(name, args.checkpoints.get(name), protocol, args.output_dir,
-                                           args.episode_steps, args.batch_size, done, args.workers)
-                            for name in args.controllers} for protocol in protocols}
+    from .. import parallel
+
+    try:
+        rows = {protocol.name: {name: evaluate(name, args.checkpoints.get(name), protocol, args.output_dir,
+                                               args.episode_steps, args.batch_size, done, args.workers,
+                                               args.backend, args.ray_address)
+                                for name in args.controllers} for protocol in protocols}
+    except (parallel.WorkerLost, parallel.BackendUnavailable) as e:
+        sys.exit(f"ilsrd-benchmark: error: {e}; the finished episodes are saved, rerun the same command to resume")
     record = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "checkpoints"}
     record["checkpoints"] = {k: {"path": str(v), "digest": checkpoint_digest(v)} for k, v in args.checkpoints.items()}
     print(write_outputs(args.output_dir, protocols, rows, record))

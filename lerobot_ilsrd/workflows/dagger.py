@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import parallel
 from ..dataset_tools import seeds as seed_ranges
 from ..dataset_tools.provenance import checkpoint_digest, settings_digest, write_atomic
 from ..envs.task import EPISODE_STEPS, GYM_ID
@@ -34,7 +35,7 @@ from ..lerobot_cli import FINAL_CHECKPOINT, lerobot_train, offline_env
 
 STATE_FILE = "dagger.json"
 ROUND_SEED_STRIDE = 1000  # round r rolls the policy out from seeds seed + 1000·r + i
-# What a rerun must share with the run in --output-dir (not --rounds, nor the process counts).
+# What a rerun must share with the run in --output-dir (not --rounds, nor the process counts or backend).
 RESUME_FLAGS = ("dataset_root", "repo_id", "policy_path", "rollouts", "rollout_steps", "label_every", "segment_steps",
                 "train_steps", "batch_size", "eval_episodes", "eval_seed", "eval_steps", "seed", "device", "decay_lr")
 
@@ -112,7 +113,7 @@ def train_round(r: int, checkpoint: Path, digest: str, settings, args) -> dict:
                         r, digest, args)
     new = len({j.key for j in jobs} - rec.completed_keys(args.dataset_root))
     n = rec.run_jobs(args.repo_id, args.dataset_root, jobs, settings, args.workers,
-                     group=max(1, len(jobs) // (2 * args.workers)))
+                     max(1, len(jobs) // (2 * args.workers)), args.backend, args.ray_address)
     print(f"round {r}: {len(jobs)} expert segments ({new} new), dataset has {n} episodes", flush=True)
     round_dir = args.output_dir / f"round_{r:02d}"
     if round_dir.exists():  # an interrupted fine-tune (or one from a replaced round): lerobot-train needs it gone
@@ -212,12 +213,14 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=seed_ranges.first("dagger"),
                    help="first rollout seed (the dagger range, disjoint from every other role's)")
     p.add_argument("--workers", type=int, default=1, help="expert labelling processes")
+    parallel.add_arguments(p, "the expert labels segments (the policy rollouts are batched in this process)")
     p.add_argument("--num-workers", type=int, default=0, help="lerobot-train data-loading workers (0: in-process)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--decay-lr", type=float, default=None,
                    help="fine-tunes decay the learning rate along a cosine to this (ilsrd's scheduler_decay_lr); "
                         "default: the checkpoint's own schedule")
     args = p.parse_args(argv)
+    parallel.check_arguments(p, args)
     for name in ("rounds", "rollouts", "rollout_steps", "label_every", "segment_steps", "train_steps",
                  "batch_size", "workers", "eval_steps"):
         if getattr(args, name) < 1:
@@ -248,6 +251,8 @@ def main(argv=None) -> None:
     except subprocess.CalledProcessError as e:
         sys.exit(f"ilsrd-dagger: error: {Path(e.cmd[0]).name} exited with status {e.returncode} (its output is above); "
                  "rerun the same command to resume")
+    except (parallel.WorkerLost, parallel.BackendUnavailable) as e:
+        sys.exit(f"ilsrd-dagger: error: {e}; the labelled segments are saved, rerun the same command to resume")
 
 
 if __name__ == "__main__":
