@@ -187,7 +187,46 @@ def bench_record() -> dict[str, tuple[float, str]]:
     return out
 
 
-SECTIONS = {"env": bench_env, "mpc": bench_mpc, "record": bench_record, "policy": bench_policy}
+def _no_op(x):
+    return x
+
+
+def bench_scaling(episodes: int = 12, steps: int = 400, no_ops: int = 200) -> dict[str, tuple[float, str]]:
+    """`ilsrd-benchmark`'s MPC episodes (heldout starts, validation seeds, `steps` steps each) per
+    minute in this process, over 2 local worker processes and over a local Ray with 2 CPUs
+    (worker start-up included; Ray's own start, once per process, apart), the Ray rate over the
+    local pool's, and what Ray adds to each episode: the wall time per task of `no_ops` tasks
+    that do nothing, on the same warm workers."""
+    import tempfile
+
+    from lerobot_ilsrd import parallel
+    from lerobot_ilsrd.benchmark.protocols import make_protocol
+    from lerobot_ilsrd.benchmark.run import evaluate
+    from lerobot_ilsrd.dataset_tools import seeds
+
+    protocol = make_protocol("heldout", episodes=episodes, seed=seeds.first("validation"))
+    walls, out = {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, workers, backend in (("local_1_worker", 1, "local"), ("local_2_workers", 2, "local"),
+                                        ("ray_2_cpus", 2, "ray")):
+            if backend == "ray":
+                t0 = time.perf_counter()
+                parallel.connect_ray(None, workers)
+                out["scaling_ray_local_start"] = (time.perf_counter() - t0, "s")
+            t0 = time.perf_counter()
+            evaluate("mpc", None, protocol, Path(tmp) / label, steps, 1, {}, workers, backend=backend)
+            walls[label] = time.perf_counter() - t0
+            out[f"scaling_mpc_{label}"] = (episodes / walls[label] * 60, "episodes/min")
+    out["scaling_ray_over_local_2_workers"] = (walls["local_2_workers"] / walls["ray_2_cpus"], "ratio")
+    t0 = time.perf_counter()
+    for _ in parallel.run_tasks(_no_op, [(i,) for i in range(no_ops)], 2, "ray"):
+        pass
+    out["scaling_ray_overhead_per_episode"] = ((time.perf_counter() - t0) / no_ops, "s")
+    return out
+
+
+SECTIONS = {"env": bench_env, "mpc": bench_mpc, "record": bench_record, "policy": bench_policy,
+            "scaling": bench_scaling}
 
 
 def main(argv=None) -> None:
