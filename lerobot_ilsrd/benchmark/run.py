@@ -161,13 +161,39 @@ def write_outputs(out: Path, protocols: list[Protocol], rows: dict[str, dict[str
     return text
 
 
+def add_controller_arguments(p: argparse.ArgumentParser) -> None:
+    """``--controllers`` and ``--checkpoint`` (read back by `resolve_controllers`)."""
+    p.add_argument("--controllers", default="mpc,pid", help=f"comma list of {','.join(CONTROLLERS)}")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                   help="checkpoint of a learned controller, e.g. "
+                        "ilsrd=outputs/dagger/round_03/checkpoints/last/pretrained_model")
+
+
+def comma_list(p: argparse.ArgumentParser, value: str, kind: str, known) -> list[str]:
+    """The names of a ``--<kind>s`` comma list, each one of `known` (else a parser error)."""
+    names = [c.strip() for c in value.split(",") if c.strip()]
+    if not names:
+        p.error(f"--{kind}s: no {kind} given; choose from {','.join(known)}")
+    for c in names:
+        if c not in known:
+            p.error(f"--{kind}s: unknown {kind} {c!r}; choose from {','.join(known)}")
+    return names
+
+
+def resolve_controllers(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """args.controllers as a checked list and args.checkpoints as {name: path}."""
+    args.controllers = comma_list(p, args.controllers, "controller", CONTROLLERS)
+    try:
+        args.checkpoints = parse_checkpoints(args.checkpoint, args.controllers)
+    except ValueError as e:
+        p.error(str(e))
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     from .. import parallel
 
     p = argparse.ArgumentParser(prog="ilsrd-benchmark", description=__doc__.split("\n\n")[0])
-    p.add_argument("--controllers", default="mpc,pid", help=f"comma list of {','.join(CONTROLLERS)}")
-    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
-                   help="checkpoint of a learned controller, e.g. ilsrd=outputs/train/checkpoints/last/pretrained_model")
+    add_controller_arguments(p)
     p.add_argument("--protocols", default="paper", help=f"comma list of {','.join(PROTOCOLS)}")
     p.add_argument("--initial-states", type=int, default=5, help="paper protocol: fixed start states")
     p.add_argument("--runs", type=int, default=5, help="paper protocol: runs per start state")
@@ -186,19 +212,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output-dir", type=Path, default=Path("outputs/benchmark"))
     args = p.parse_args(argv)
     parallel.check_arguments(p, args)
-    args.controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    args.protocols = [c.strip() for c in args.protocols.split(",") if c.strip()]
-    for kind, names, known in (("controller", args.controllers, CONTROLLERS),
-                               ("protocol", args.protocols, PROTOCOLS)):
-        if not names:
-            p.error(f"--{kind}s: no {kind} given; choose from {','.join(known)}")
-        for c in names:
-            if c not in known:
-                p.error(f"--{kind}s: unknown {kind} {c!r}; choose from {','.join(known)}")
-    try:
-        args.checkpoints = parse_checkpoints(args.checkpoint, args.controllers)
-    except ValueError as e:
-        p.error(str(e))
+    resolve_controllers(p, args)
+    args.protocols = comma_list(p, args.protocols, "protocol", PROTOCOLS)
     for name in ("initial_states", "runs", "episodes", "episode_steps", "batch_size", "workers"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")

@@ -27,13 +27,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
-from ..controllers.registry import CONTROLLERS, parse_checkpoints
+from ..controllers.registry import CONTROLLERS
 from ..dataset_tools import seeds
 from ..dataset_tools.provenance import CorruptFileError, checkpoint_digest, write_atomic
 from ..envs import metrics
 from ..envs.task import EPISODE_STEPS
 from .protocols import HELDOUT_SEED, SENSOR_NOISE_STD, Episode, Protocol
-from .run import evaluate, load_done
+from .run import add_controller_arguments, comma_list, evaluate, load_done, resolve_controllers
 
 
 @dataclass(frozen=True)
@@ -135,9 +135,7 @@ def parse_levels(items: list[str]) -> dict[str, tuple[float, ...]]:
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="ilsrd-sweep", description=__doc__.split("\n\n")[0])
-    p.add_argument("--controllers", default="mpc,pid", help=f"comma list of {','.join(CONTROLLERS)}")
-    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
-                   help="checkpoint of a learned controller, e.g. ilsrd=outputs/dagger/round_03/checkpoints/last/pretrained_model")
+    add_controller_arguments(p)
     p.add_argument("--sweeps", default=",".join(SWEEPS), help=f"comma list of {','.join(SWEEPS)}")
     p.add_argument("--levels", action="append", default=[], metavar="SWEEP=V1,V2,...",
                    help="replace a sweep's levels (defaults: " + "; ".join(
@@ -149,19 +147,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, default=1, help="processes for controllers that act on one env at a time")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/sweep"))
     args = p.parse_args(argv)
-    args.controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    args.sweeps = [s.strip() for s in args.sweeps.split(",") if s.strip()]
-    for kind, names, known in (("controller", args.controllers, CONTROLLERS), ("sweep", args.sweeps, SWEEPS)):
-        if not names:
-            p.error(f"--{kind}s: no {kind} given; choose from {','.join(known)}")
-        for name in names:
-            if name not in known:
-                p.error(f"--{kind}s: unknown {kind} {name!r}; choose from {','.join(known)}")
+    resolve_controllers(p, args)
+    args.sweeps = comma_list(p, args.sweeps, "sweep", SWEEPS)
     for name in ("episodes", "episode_steps", "batch_size", "workers"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     try:
-        args.checkpoints = parse_checkpoints(args.checkpoint, args.controllers)
         levels = parse_levels(args.levels)
         seeds.check("validation" if seeds.role_of(args.seed) == "validation" else "test", args.seed, args.episodes)
     except ValueError as e:
