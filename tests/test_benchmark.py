@@ -76,10 +76,11 @@ def test_bad_arguments_are_clear_errors(argv, match, capsys):
 
 
 def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset, tmp_path):
-    """Two variants for one seed through the real CLIs: the base (trained and its DAgger round),
-    the zero target (the same), and an inference-time variant on the base's final checkpoint;
-    the dataset is copied per run and the original never grows; a rerun recomputes nothing; other
-    settings are refused."""
+    """Two variants for one seed through the real CLIs, two runs at once: the base (trained and
+    its DAgger round) and the zero target (the same) side by side, each on one torch thread with
+    its output in its run directory, then an inference-time variant on the base's final
+    checkpoint; the dataset is copied per run and the original never grows; a rerun (one run at
+    a time) recomputes nothing; other settings are refused."""
     from conftest import BIN, ENV, REPO, run
 
     from lerobot_ilsrd.dataset_tools.provenance import dataset_digest
@@ -90,7 +91,10 @@ def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset,
             "Zero Initial Target,w/o temporal aggregation", "--seeds", "7", "--steps", "2", "--dagger-rounds", "1",
             "--dagger-rollouts", "1", "--label-every", "20", "--segment-steps", "5", "--dagger-train-steps", "2",
             "--batch-size", "4", "--episodes", "2", "--episode-steps", "30", "--workers", "1", "--output-dir", out]
-    run(argv, cwd=tmp_path)  # the default config is found outside the checkout
+    log = run(argv + ["--jobs", "2"], cwd=tmp_path).stdout  # the default config is found outside the checkout
+    events = [line.split(":")[0] for line in log.splitlines() if "training" in line and line.startswith("[ablation]")]
+    assert set(events[:2]) == {"[ablation] training IL-SRD (ours), seed 7", "[ablation] training Zero Initial Target, seed 7"}
+    assert events[2].startswith("[ablation] finished training")  # both trainings started before either ended
     text = (out / "ablation.md").read_text()
     assert "| Zero Initial Target | " in text
     assert "| w/o temporal aggregation |" in text and "1 DAgger rounds" in text
@@ -101,6 +105,8 @@ def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset,
     rounds = json.loads((zero / "dagger" / "dagger.json").read_text())["rounds"]
     assert [r["round"] for r in rounds] == [1] and rounds[0]["segments"] > 0  # no validation: no round 0
     assert dataset_digest(zero / "dataset") != before  # DAgger grew the run's own copy
+    assert f"(OMP_NUM_THREADS=1, output: {zero / 'train.log'})" in log
+    assert "End of training" in (zero / "train.log").read_text()  # lerobot-train's own output
     derived = json.loads((out / "w_o_temporal_aggregation" / "seed_7" / "pretrained_model" / "config.json").read_text())
     assert derived["temporal_aggregation"] is False and derived["n_action_steps"] is None
     base_final = out / "il_srd__ours" / "seed_7" / "dagger" / "round_01" / "checkpoints" / "last" / "pretrained_model"
@@ -116,6 +122,32 @@ def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset,
     again = subprocess.run([str(a) for a in argv], cwd=tmp_path, env=ENV, capture_output=True,
                            text=True, timeout=300)
     assert again.returncode != 0 and "made with other steps" in again.stderr  # never mixed with the 2-step one
+
+
+def test_ablation_stage_failure_with_parallel_runs_names_its_log(tiny_dataset, tmp_path):
+    """A training that fails while another runs beside it (Vanilla BC, from its own preset, for
+    100k steps) ends the command with an error naming the failed stage's log, and the other
+    training is ended with it."""
+    from conftest import BIN, ENV, REPO
+
+    from lerobot_ilsrd.presets import preset_path
+
+    config = json.loads(preset_path("ilsrd_cpu").read_text())
+    config["policy"]["chunk_size"] = 0
+    (tmp_path / "bad.json").write_text(json.dumps(config))
+    out = tmp_path / "abl"
+    failed = subprocess.run([str(a) for a in [
+        BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, "--repo-id", REPO, "--config-path", tmp_path / "bad.json",
+        "--variants", "IL-SRD (ours),Vanilla BC + DAgger", "--seeds", "7", "--steps", "100000", "--dagger-rounds", "0",
+        "--episodes", "1", "--episode-steps", "30", "--jobs", "2", "--output-dir", out]],
+        cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300)
+    assert failed.returncode != 0
+    assert "failed (its output: " in failed.stderr and "train.log); rerun the same command to resume" in failed.stderr
+    assert "chunk_size" in "".join(p.read_text() for p in out.rglob("train.log"))
+    assert "Traceback" not in failed.stderr
+    assert subprocess.run(["pgrep", "-f", str(out)], capture_output=True).returncode == 1  # none left
+    bc = out / "vanilla_bc___dagger" / "seed_7"
+    assert (bc / "run.json").is_file() and not (bc / "train" / "checkpoints").exists()
 
 
 def test_ablation_summary_is_mean_and_spread_over_seeds():

@@ -16,18 +16,21 @@ was run with: a rerun with others is refused), ``dataset/`` (a copy of ``--datas
 DAgger grows; the original is never written), ``train/``, ``dagger/``, the evaluation's
 ``episodes.jsonl`` and trajectories (the benchmark's keys). Every stage resumes: a finished
 training is reused, an interrupted one is run again, DAgger and the evaluation resume on their
-own keys. Writes ``ablation.md`` and ``ablation.json``: per variant the docked count of each
-seed, pooled with its 95 % interval, and CS, SEC, ATTP, ATRP, ESR as mean ± std over the seeds'
-means.
+own keys. ``--jobs N`` runs N runs at once. Writes ``ablation.md`` and ``ablation.json``: per
+variant the docked count of each seed, pooled with its 95 % interval, and CS, SEC, ATTP, ATRP,
+ESR as mean ± std over the seeds' means.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
 import subprocess
 import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -84,10 +87,39 @@ def slug(name: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in name).strip("_").lower()
 
 
-def stage(cmd: list, what: str) -> None:
-    print(f"[ablation] {what}: {' '.join(str(c) for c in cmd[1:])}", flush=True)
-    if subprocess.run([str(c) for c in cmd], env=offline_env()).returncode:
-        sys.exit(f"ilsrd-ablation: error: {what} failed (its output is above); rerun the same command to resume")
+class Stages:
+    """Runs the stages' subprocesses. With `jobs` > 1 runs go in parallel: each stage gets one
+    torch thread (``OMP_NUM_THREADS=1``: on a 2-core CPU two one-thread trainings together make
+    ~2.3× the steps of one two-thread training) and writes its output to ``<run_dir>/<stage>.log``
+    instead of the terminal; `stop()` ends those still running when another run failed."""
+
+    def __init__(self, jobs: int):
+        self.jobs, self.running, self.stopped, self.lock = jobs, set(), False, threading.Lock()
+        self.env = offline_env(**({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"} if jobs > 1 else {}))
+
+    def __call__(self, cmd: list, what: str, log: Path) -> None:
+        argv = [str(c) for c in cmd]
+        print(f"[ablation] {what}: {' '.join(argv[1:])}" + (f" (OMP_NUM_THREADS=1, output: {log})" if self.jobs > 1
+                                                              else ""), flush=True)
+        with open(log, "a") if self.jobs > 1 else contextlib.nullcontext() as out:
+            with self.lock:
+                if self.stopped:
+                    sys.exit(1)  # another run failed: its error is the one reported
+                proc = subprocess.Popen(argv, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None)
+                self.running.add(proc)
+            rc = proc.wait()
+            with self.lock:
+                self.running.discard(proc)
+        if rc:
+            where = log if self.jobs > 1 else "above"
+            sys.exit(f"ilsrd-ablation: error: {what} failed (its output: {where}); rerun the same command to resume")
+        print(f"[ablation] finished {what}", flush=True)
+
+    def stop(self) -> None:
+        with self.lock:
+            self.stopped = True
+            for proc in self.running:
+                proc.terminate()
 
 
 def check_settings(run_dir: Path, settings: dict) -> None:
@@ -103,7 +135,7 @@ def check_settings(run_dir: Path, settings: dict) -> None:
     write_atomic(record, json.dumps(settings, indent=1))
 
 
-def train_run(name: str, variant: Variant, seed: int, args, run_dir: Path) -> Path:
+def train_run(name: str, variant: Variant, seed: int, args, run_dir: Path, stage: Stages) -> Path:
     """Copy the dataset, lerobot-train the variant, run the DAgger rounds; the final checkpoint."""
     config = preset_path(variant.config) if variant.config else args.config_path
     check_settings(run_dir, {"variant": name, "overrides": variant.overrides, "config": json.loads(config.read_text()),
@@ -120,7 +152,8 @@ def train_run(name: str, variant: Variant, seed: int, args, run_dir: Path) -> Pa
         stage(lerobot_train(args.repo_id, dataset, run_dir / "train", config_path=config, options={
             "steps": args.steps, "save_freq": args.steps, "seed": seed, "policy.device": args.device,
             "num_workers": args.num_workers, "job_name": slug(name),
-            **{f"policy.{k}": v for k, v in variant.overrides.items()}}), f"training {name}, seed {seed}")
+            **{f"policy.{k}": v for k, v in variant.overrides.items()}}), f"training {name}, seed {seed}",
+              run_dir / "train.log")
     if not args.dagger_rounds:
         return trained
     r = args.recipe
@@ -129,7 +162,7 @@ def train_run(name: str, variant: Variant, seed: int, args, run_dir: Path) -> Pa
                   "--rollout-steps", args.episode_steps, "--label-every", r["label_every"], "--segment-steps",
                   r["segment_steps"], "--train-steps", r["train_steps"], "--batch-size", r["batch_size"],
                   "--eval-episodes", 0, "--decay-lr", r["decay_lr"], "--workers", args.workers, "--num-workers",
-                  args.num_workers, "--device", args.device), f"DAgger for {name}, seed {seed}")
+                  args.num_workers, "--device", args.device), f"DAgger for {name}, seed {seed}", run_dir / "dagger.log")
     rounds = json.loads((run_dir / "dagger" / "dagger.json").read_text())["rounds"]
     return Path([e for e in rounds if e["round"] > 0 and "checkpoint" in e][-1]["checkpoint"])
 
@@ -205,6 +238,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--initial-states", type=int, default=5, help="paper protocol: start states")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--workers", type=int, default=2, help="expert processes of the DAgger labelling")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="runs at once, each stage on one torch thread, its output in <run_dir>/<stage>.log "
+                        "(2 on this 2-core CPU: ~2.3x the training steps of 1)")
     p.add_argument("--num-workers", type=int, default=0, help="lerobot-train data-loading workers")
     p.add_argument("--device", default="cpu")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/ablation"))
@@ -228,7 +264,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     if not args.seeds or len(set(args.seeds)) != len(args.seeds) or min(args.seeds) < 0:
         p.error(f"--seeds must be distinct integers >= 0, got {args.seeds}")
     for name in ("steps", "dagger_rollouts", "label_every", "segment_steps", "dagger_train_steps", "batch_size",
-                 "episodes", "runs", "initial_states", "episode_steps", "workers"):
+                 "episodes", "runs", "initial_states", "episode_steps", "workers", "jobs"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("dagger_rounds", "num_workers"):
@@ -257,25 +293,45 @@ def main(argv=None) -> None:
     out = args.output_dir.resolve()
     protocol = make_protocol(args.protocol, initial_states=args.initial_states, runs=args.runs, episodes=args.episodes,
                              seed=args.seed)
-    finals: dict[int, Path] = {}  # the base variant's final checkpoint per seed
-    order = sorted(args.variants, key=lambda v: (v != BASE, not args.variants[v].inference_only))  # cheap ones first
-    results: dict[str, dict[int, list[dict]]] = {}
-    for name in order:
-        variant = args.variants[name]
-        results[name] = {}
-        for seed in args.seeds:
-            run_dir = out / slug(name) / f"seed_{seed}"
-            if variant.inference_only:
-                if seed not in finals:
-                    finals[seed] = train_run(BASE, PRESETS[args.preset][BASE], seed, args, out / slug(BASE) / f"seed_{seed}")
-                checkpoint = derived_checkpoint(finals[seed], variant.overrides, run_dir)
-            else:
-                checkpoint = train_run(name, variant, seed, args, run_dir)
-                if name == BASE:
-                    finals[seed] = checkpoint
-            rows = evaluate(controller_for_checkpoint(checkpoint), checkpoint, protocol, run_dir, args.episode_steps,
-                            25, load_done(run_dir))
-            results[name][seed] = [r["metrics"] for r in rows]
+    base = PRESETS[args.preset][BASE]
+    inference = [n for n in args.variants if args.variants[n].inference_only]
+    trained = [BASE] * (bool(inference) or BASE in args.variants) + [
+        n for n in args.variants if n != BASE and n not in inference]
+    stage = Stages(args.jobs)
+    if args.jobs > 1:
+        import torch
+
+        torch.set_num_threads(1)  # the evaluations run in parallel too
+
+    def scored(name: str, checkpoint: Path, run_dir: Path) -> list[dict] | None:
+        if name not in args.variants:
+            return None  # the base, trained for the inference-time variants only
+        rows = evaluate(controller_for_checkpoint(checkpoint), checkpoint, protocol, run_dir, args.episode_steps, 25,
+                        load_done(run_dir))
+        return [r["metrics"] for r in rows]
+
+    def trained_run(name: str, seed: int) -> tuple[Path, list[dict] | None]:
+        run_dir = out / slug(name) / f"seed_{seed}"
+        checkpoint = train_run(name, args.variants.get(name, base), seed, args, run_dir, stage)
+        return checkpoint, scored(name, checkpoint, run_dir)
+
+    def derived_run(name: str, seed: int, base_run) -> tuple[Path, list[dict] | None]:
+        run_dir = out / slug(name) / f"seed_{seed}"
+        checkpoint = derived_checkpoint(base_run.result()[0], args.variants[name].overrides, run_dir)
+        return checkpoint, scored(name, checkpoint, run_dir)
+
+    # The inference-time variants are queued after every training: a run waits only on a base
+    # run queued before it (so on one already running or done), and no thread idles on it early.
+    pool = ThreadPoolExecutor(args.jobs)
+    try:
+        runs = {(n, s): pool.submit(trained_run, n, s) for n in trained for s in args.seeds}
+        runs |= {(n, s): pool.submit(derived_run, n, s, runs[BASE, s]) for n in inference for s in args.seeds}
+        results = {n: {s: runs[n, s].result()[1] for s in args.seeds} for n in args.variants}
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        stage.stop()
+        raise
+    pool.shutdown()
     summaries = {name: variant_summary(results[name]) for name in args.variants}
     what = (f"{args.episodes} held-out episodes (seeds {args.seed}-{args.seed + args.episodes - 1})"
             if args.protocol == "heldout" else f"the paper protocol ({args.initial_states} starts × {args.runs} runs)")
