@@ -191,8 +191,9 @@ def variant_summary(per_seed: dict[int, list[dict]]) -> dict:
     n = sum(len(eps) for eps in per_seed.values())
     out = {"docked": docked, "episodes": {s: len(eps) for s, eps in per_seed.items()},
            "pooled_rate": sum(docked.values()) / n, "pooled_interval": metrics.wilson_interval(sum(docked.values()), n)}
+    summaries = [metrics.summarize(eps) for eps in per_seed.values()]
     for key, _, _ in SUMMARY:
-        means = [metrics.summarize(eps)[key]["mean"] for eps in per_seed.values()]
+        means = [s[key]["mean"] for s in summaries]
         means = [m for m in means if m is not None and np.isfinite(m)]
         out[key] = {"mean": float(np.mean(means)) if means else None,
                     "std": float(np.std(means)) if means else None, "seeds": len(means)}

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import parallel
 from ..envs.task import EPISODE_STEPS
 from ..dataset_tools.provenance import (CorruptFileError, append_jsonl, checkpoint_digest, read_jsonl, settings_digest,
                                        write_atomic)
@@ -84,8 +85,6 @@ def _unbatched_rollouts(name: str, checkpoint: Path | None, protocol: Protocol, 
         for episode in episodes:
             yield episode, rollout(env, controller, **episode.reset_kwargs())
         return
-    from .. import parallel
-
     tasks = [(name, checkpoint, protocol, episode_steps, e) for e in episodes]
     for i, traj in parallel.run_tasks(_episode_in_worker, tasks, workers, backend, ray_address):
         yield episodes[i], traj
@@ -190,8 +189,6 @@ def resolve_controllers(p: argparse.ArgumentParser, args: argparse.Namespace) ->
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    from .. import parallel
-
     p = argparse.ArgumentParser(prog="ilsrd-benchmark", description=__doc__.split("\n\n")[0])
     add_controller_arguments(p)
     p.add_argument("--protocols", default="paper", help=f"comma list of {','.join(PROTOCOLS)}")
@@ -245,8 +242,6 @@ def main(argv=None) -> None:
     protocols = [make_protocol(name, initial_states=args.initial_states, runs=args.runs, episodes=args.episodes,
                                seed=args.seed, noise_scale=args.noise_scale, mass_factor=args.mass_factor,
                                inertia_factor=args.inertia_factor) for name in args.protocols]
-    from .. import parallel
-
     try:
         rows = {protocol.name: {name: evaluate(name, args.checkpoints.get(name), protocol, args.output_dir,
                                                args.episode_steps, args.batch_size, done, args.workers,
