@@ -93,8 +93,9 @@ def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset,
             "--batch-size", "4", "--episodes", "2", "--episode-steps", "30", "--workers", "1", "--output-dir", out]
     log = run(argv + ["--jobs", "2"], cwd=tmp_path).stdout  # the default config is found outside the checkout
     events = [line.split(":")[0] for line in log.splitlines() if "training" in line and line.startswith("[ablation]")]
-    assert set(events[:2]) == {"[ablation] training IL-SRD (ours), seed 7", "[ablation] training Zero Initial Target, seed 7"}
-    assert events[2].startswith("[ablation] finished training")  # both trainings started before either ended
+    assert set(events[:2]) == {"[ablation] training IL-SRD (ours), seed 7",
+                               "[ablation] training Zero Initial Target, seed 7"}, log  # both started before
+    assert events[2].startswith("[ablation] finished training"), log                   # either ended
     text = (out / "ablation.md").read_text()
     assert "| Zero Initial Target | " in text
     assert "| w/o temporal aggregation |" in text and "1 DAgger rounds" in text

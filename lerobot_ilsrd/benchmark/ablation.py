@@ -30,7 +30,7 @@ import shutil
 import subprocess
 import sys
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -90,7 +90,7 @@ def slug(name: str) -> str:
 class Stages:
     """Runs the stages' subprocesses. With `jobs` > 1 runs go in parallel: each stage gets one
     torch thread (``OMP_NUM_THREADS=1``: on a 2-core CPU two one-thread trainings together make
-    ~2.3× the steps of one two-thread training) and writes its output to ``<run_dir>/<stage>.log``
+    about twice the steps of one two-thread training) and writes its output to ``<run_dir>/<stage>.log``
     instead of the terminal; `stop()` ends those still running when another run failed."""
 
     def __init__(self, jobs: int):
@@ -99,8 +99,7 @@ class Stages:
 
     def __call__(self, cmd: list, what: str, log: Path) -> None:
         argv = [str(c) for c in cmd]
-        print(f"[ablation] {what}: {' '.join(argv[1:])}" + (f" (OMP_NUM_THREADS=1, output: {log})" if self.jobs > 1
-                                                              else ""), flush=True)
+        self.say(f"{what}: {' '.join(argv[1:])}" + (f" (OMP_NUM_THREADS=1, output: {log})" if self.jobs > 1 else ""))
         with open(log, "a") if self.jobs > 1 else contextlib.nullcontext() as out:
             with self.lock:
                 if self.stopped:
@@ -113,7 +112,11 @@ class Stages:
         if rc:
             where = log if self.jobs > 1 else "above"
             sys.exit(f"ilsrd-ablation: error: {what} failed (its output: {where}); rerun the same command to resume")
-        print(f"[ablation] finished {what}", flush=True)
+        self.say(f"finished {what}")
+
+    def say(self, text: str) -> None:
+        with self.lock:  # one line at a time: print's text and newline are separate writes
+            print(f"[ablation] {text}", flush=True)
 
     def stop(self) -> None:
         with self.lock:
@@ -241,7 +244,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, default=2, help="expert processes of the DAgger labelling")
     p.add_argument("--jobs", type=int, default=1,
                    help="runs at once, each stage on one torch thread, its output in <run_dir>/<stage>.log "
-                        "(2 on this 2-core CPU: ~2.3x the training steps of 1)")
+                        "(on a 2-core CPU, 2 trains about twice as fast as 1: see the README)")
     p.add_argument("--num-workers", type=int, default=0, help="lerobot-train data-loading workers")
     p.add_argument("--device", default="cpu")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/ablation"))
@@ -327,6 +330,10 @@ def main(argv=None) -> None:
     try:
         runs = {(n, s): pool.submit(trained_run, n, s) for n in trained for s in args.seeds}
         runs |= {(n, s): pool.submit(derived_run, n, s, runs[BASE, s]) for n in inference for s in args.seeds}
+        finished, _ = wait(runs.values(), return_when=FIRST_EXCEPTION)  # the first failure, in whichever run
+        for future in finished:
+            if future.exception() is not None:
+                raise future.exception()
         results = {n: {s: runs[n, s].result()[1] for s in args.seeds} for n in args.variants}
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
