@@ -299,8 +299,9 @@ def main(argv=None) -> None:
                              seed=args.seed)
     base = PRESETS[args.preset][BASE]
     inference = [n for n in args.variants if args.variants[n].inference_only]
-    trained = [BASE] * (bool(inference) or BASE in args.variants) + [
-        n for n in args.variants if n != BASE and n not in inference]
+    trained = [n for n in args.variants if n not in inference]
+    if inference and BASE not in trained:
+        trained.insert(0, BASE)  # trained for its checkpoints only
     stage = Stages(args.jobs)
     if args.jobs > 1:
         import torch
@@ -309,7 +310,7 @@ def main(argv=None) -> None:
 
     def scored(name: str, checkpoint: Path, run_dir: Path) -> list[dict] | None:
         if name not in args.variants:
-            return None  # the base, trained for the inference-time variants only
+            return None  # the base, trained for its checkpoints only
         rows = evaluate(controller_for_checkpoint(checkpoint), checkpoint, protocol, run_dir, args.episode_steps, 25,
                         load_done(run_dir))
         return [r["metrics"] for r in rows]
