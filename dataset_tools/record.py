@@ -41,6 +41,7 @@ import signal
 import sys
 import tarfile
 import tempfile
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -347,6 +348,31 @@ def _sigint_deferred():
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
+class _CtrlCCounter(contextlib.AbstractContextManager):
+    """Counts Ctrl-C presses while open; each still raises KeyboardInterrupt. The count tells a
+    second press apart from the first even when it lands while the first is still unwinding
+    (a Ctrl-C pressed twice during a merge). Counts nothing (stays 0) off the main thread or
+    where Ctrl-C was not Python's default (ignored, or handled by the caller)."""
+
+    def __init__(self):
+        self.count = 0
+        self._previous = None
+
+    def __enter__(self):
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+            self._previous = signal.signal(signal.SIGINT, self._press)
+        return self
+
+    def _press(self, signum, frame):
+        self.count += 1
+        signal.default_int_handler(signum, frame)
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
 def _swap(root: Path, new: Path, old: Path) -> None:
     """Put the complete dataset `new` in place of `root`, which is kept as `old`."""
     with _sigint_deferred():
@@ -566,27 +592,39 @@ def _run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: Record
     todo = [j for j in jobs if j.key not in done]
     groups = [todo[i:i + group] for i in range(0, len(todo), group)]
     overall = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes", unit="ep")
-    try:
-        if workers == 1 and backend == "local":
-            for g in groups:
-                metas = record_part(g, settings, parts_dir(root) / g[0].key, repo_id)
-                overall.update(len(metas))
-                overall.set_postfix(docked=metas[-1]["docked"])
-        else:
-            _record_in_workers(groups, settings, root, repo_id, workers, overall, backend, ray_address)
-        overall.close()
-        n = merge(root, repo_id)
-    except KeyboardInterrupt:
-        overall.close()
-        tqdm_write("\ninterrupted: merging the finished parts (Ctrl-C again to skip)")
-        with contextlib.suppress(KeyboardInterrupt):  # then the root stays as it was; --resume merges
-            merge(root, repo_id)
-        waiting = f" (and {parts_dir(root)})" if completed_parts(root) else ""
-        tqdm_write(f"interrupted: {len(completed_keys(root))} episodes saved in {root}{waiting}; "
-                   "rerun with --resume to continue")
-        raise
+    with _CtrlCCounter() as presses:
+        try:
+            if workers == 1 and backend == "local":
+                for g in groups:
+                    metas = record_part(g, settings, parts_dir(root) / g[0].key, repo_id)
+                    overall.update(len(metas))
+                    overall.set_postfix(docked=metas[-1]["docked"])
+            else:
+                _record_in_workers(groups, settings, root, repo_id, workers, overall, backend, ray_address)
+            overall.close()
+            n = merge(root, repo_id)
+        except KeyboardInterrupt:
+            _after_interrupt(root, repo_id, overall, presses)
+            raise
     shutil.rmtree(parts_dir(root), ignore_errors=True)
     return n
+
+
+def _after_interrupt(root: Path, repo_id: str, overall, presses: _CtrlCCounter) -> None:
+    """Ctrl-C: merge the finished parts, unless Ctrl-C is pressed again (before or during that
+    merge); then the root stays as it was and --resume merges them."""
+    merged = False
+    with contextlib.suppress(KeyboardInterrupt):
+        overall.close()
+        if presses.count <= 1:
+            tqdm_write("\ninterrupted: merging the finished parts (Ctrl-C again to skip)")
+            merge(root, repo_id)
+            merged = True
+    if not merged:
+        tqdm_write("\ninterrupted again: merge skipped")
+    waiting = f" (and {parts_dir(root)})" if completed_parts(root) else ""
+    tqdm_write(f"interrupted: {len(completed_keys(root))} episodes saved in {root}{waiting}; "
+               "rerun with --resume to continue")
 
 
 def _record_in_workers(groups, settings, root, repo_id, workers, overall, backend, ray_address) -> None:

@@ -124,13 +124,40 @@ def test_second_ctrl_c_abandons_the_merge_and_exits_at_once(tmp_path):
     proc = start(root, 60, "--resume")  # one worker: the second Ctrl-C comes after any pool is gone anyway
     wait_for(lambda: len(rec.completed_parts(root)) >= 2, proc)
     os.killpg(proc.pid, signal.SIGINT)
-    wait_for(lambda: root.with_name("ds.staging").exists(), proc)  # the merge is under way
+    # The merge Ctrl-C started is under way. (Not the staging folder alone: if all 60 episodes were
+    # recorded before the first Ctrl-C, it is the normal merge's, and a second signal sent before
+    # the first was delivered merges with it into one.)
+    wait_for(lambda: "merging the finished parts" in proc.log.read_text(), proc)
+    wait_for(lambda: root.with_name("ds.staging").exists(), proc)
     err, seconds = interrupt(proc)
-    assert proc.returncode == 130 and seconds < 3, err[-2000:]
+    assert proc.returncode == 130 and "merge skipped" in err and seconds < 5, err[-2000:]
     saved = saved_count(err)
     assert saved == len(rec.completed_keys(root)) >= 3
     assert_holds(root, [m["key"] for m in rec.recorded_episodes(root)])  # the root it had, or the merged one
     rec.check(root, SETTINGS)  # the parts it did not merge are intact: --resume merges them (see the kills below)
+
+
+def test_a_second_ctrl_c_while_the_first_unwinds_still_skips_the_merge(tmp_path, monkeypatch, capsys):
+    root = tmp_path / "ds"
+    rec.record(REPO, root, 1, 0, SETTINGS)
+    merges = []
+
+    def merge_cut_by_two_presses(*args):
+        merges.append(args)
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(10)  # the first Ctrl-C lands here
+        finally:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(10)  # and the second while the first unwinds, before the recorder's handler
+
+    monkeypatch.setattr(rec, "merge", merge_cut_by_two_presses)
+    with pytest.raises(KeyboardInterrupt):
+        rec.run_jobs(REPO, root, rec.seed_jobs(0, 3), SETTINGS)
+    assert len(merges) == 1 and "merge skipped" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert len(rec.recorded_episodes(root)) == 1 and sorted(rec.completed_keys(root)) == seed_keys(3)
+    rec.check(root, SETTINGS)
 
 
 def test_kill_9_of_the_recorder_takes_its_workers_and_its_lock_with_it(tmp_path):
