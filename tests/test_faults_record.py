@@ -19,6 +19,7 @@ from lerobot_ilsrd.dataset_tools.provenance import settings_digest
 REPO = "local/test_faults"
 STEPS = 30
 SETTINGS = rec.RecordingSettings(expert="pd", episode_steps=STEPS)
+MANY = 200  # more episodes than the recorder finishes before a test's Ctrl-C, on a slow machine too
 
 
 def cli(root, num_episodes, *extra):
@@ -104,16 +105,16 @@ def copy_dataset(src, dst):
 # --------------------------------------------------------------------------- interrupts and concurrency
 def test_ctrl_c_with_workers_merges_the_finished_parts_and_exits_130(tmp_path):
     root = tmp_path / "ds"
-    proc = start(root, 60, "--workers", "2")
+    proc = start(root, MANY, "--workers", "2")
     wait_for(lambda: rec.completed_parts(root), proc)
     # A second recorder on the same root is refused while the first runs.
     with pytest.raises(RuntimeError, match="being recorded by another process"):
-        rec.record(REPO, root, 60, 0, SETTINGS, resume=True)
+        rec.record(REPO, root, MANY, 0, SETTINGS, resume=True)
     err, seconds = interrupt(proc)
     assert proc.returncode == 130 and seconds < 10, err[-2000:]
     assert group_empty(proc.pid), "a worker outlived the recorder"
     saved = saved_count(err)
-    assert 1 <= saved < 60 and not rec.completed_parts(root)  # everything finished is merged
+    assert 1 <= saved < MANY and not rec.completed_parts(root)  # everything finished is merged
     assert_holds(root, [m["key"] for m in rec.recorded_episodes(root)])
     assert len(rec.recorded_episodes(root)) == saved
 
@@ -121,12 +122,12 @@ def test_ctrl_c_with_workers_merges_the_finished_parts_and_exits_130(tmp_path):
 def test_second_ctrl_c_abandons_the_merge_and_exits_at_once(tmp_path):
     root = tmp_path / "ds"
     rec.record(REPO, root, 1, 0, SETTINGS)
-    proc = start(root, 60, "--resume")  # one worker: the second Ctrl-C comes after any pool is gone anyway
+    proc = start(root, MANY, "--resume")  # one worker: the second Ctrl-C comes after any pool is gone anyway
     wait_for(lambda: len(rec.completed_parts(root)) >= 2, proc)
     os.killpg(proc.pid, signal.SIGINT)
-    # The merge Ctrl-C started is under way. (Not the staging folder alone: if all 60 episodes were
-    # recorded before the first Ctrl-C, it is the normal merge's, and a second signal sent before
-    # the first was delivered merges with it into one.)
+    # The merge Ctrl-C started is under way. (Not the staging folder alone: were every episode
+    # recorded before the first Ctrl-C, it would be the normal merge's, and a second signal sent
+    # before the first is delivered arrives with it as one.)
     wait_for(lambda: "merging the finished parts" in proc.log.read_text(), proc)
     wait_for(lambda: root.with_name("ds.staging").exists(), proc)
     err, seconds = interrupt(proc)
