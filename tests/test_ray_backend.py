@@ -114,20 +114,27 @@ def test_ctrl_c_with_ray_kills_the_episodes_in_flight_and_a_rerun_computes_only_
     protocol = make_protocol("heldout", episodes=3, seed=VALIDATION_SEED)
     out = tmp_path / "bench"
     real = bench.save_episode
+    in_flight = []
 
     def interrupted(*args):
         if (out / bench.EPISODES_FILE).is_file():
+            in_flight.extend(running("_episode_in_worker"))
             raise KeyboardInterrupt
         return real(*args)
 
+    def alive() -> list[int]:
+        return [pid for pid in in_flight if Path(f"/proc/{pid}").exists()]
+
     monkeypatch.setattr(bench, "save_episode", interrupted)
     out.mkdir()
-    with pytest.raises(KeyboardInterrupt):  # at the second episode, the third (2,500 steps: seconds) in flight
+    with pytest.raises(KeyboardInterrupt):  # at the second episode, the third (~1.5 s) in flight
         bench.evaluate("pid", None, protocol, out, 2500, 1, {}, workers=2, backend="ray")
-    deadline = time.monotonic() + 1.0
-    while running("_episode_in_worker") and time.monotonic() < deadline:
+    assert in_flight
+    # A worker whose episode ends normally lives on for the next task: only the cancel kills it.
+    deadline = time.monotonic() + 10.0
+    while alive() and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert not running("_episode_in_worker")
+    assert not alive(), f"the workers running the episodes in flight, {in_flight}, were not killed"
     monkeypatch.setattr(bench, "save_episode", real)
     assert len(bench.load_done(out)) == 1
     rows = bench.evaluate("pid", None, protocol, out, 2500, 1, bench.load_done(out), workers=2, backend="ray")
