@@ -80,7 +80,7 @@ def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset,
     its DAgger round) and the zero target (the same) side by side, each on one torch thread with
     its output in its run directory, then an inference-time variant on the base's final
     checkpoint; the dataset is copied per run and the original never grows; a rerun (one run at
-    a time) recomputes nothing; other settings are refused."""
+    a time) in the moved output dir recomputes nothing; other settings are refused."""
     from conftest import BIN, ENV, REPO, run
 
     from lerobot_ilsrd.dataset_tools.provenance import dataset_digest
@@ -117,8 +117,13 @@ def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset,
     assert summary["Zero Initial Target"]["episodes"] == {"7": 2}
     episodes = {p: p.read_text().count("\n") for p in out.rglob("episodes.jsonl")}
     assert len(episodes) == 2 and set(episodes.values()) == {2}
-    run(argv, cwd=tmp_path)  # resumed: nothing trained or evaluated again
-    assert {p: p.read_text().count("\n") for p in out.rglob("episodes.jsonl")} == episodes
+    moved = tmp_path / "moved"
+    out.rename(moved)  # a run folder moved (to another disk, say) still resumes
+    argv[argv.index("--output-dir") + 1] = moved
+    log = run(argv, cwd=tmp_path).stdout  # resumed: nothing trained or evaluated again
+    assert "[ablation] training" not in log and "round 1: done before" in log, log
+    assert {p.relative_to(moved): p.read_text().count("\n") for p in moved.rglob("episodes.jsonl")} == {
+        p.relative_to(out): n for p, n in episodes.items()}
     argv[argv.index("--steps") + 1] = "3"
     again = subprocess.run([str(a) for a in argv], cwd=tmp_path, env=ENV, capture_output=True,
                            text=True, timeout=300)

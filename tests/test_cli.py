@@ -2,9 +2,9 @@
 
 import json
 import shutil
-from pathlib import Path
 
 from lerobot_ilsrd.dataset_tools import record as rec
+from lerobot_ilsrd.workflows import dagger
 
 from conftest import BIN, REPO, run
 
@@ -30,9 +30,11 @@ def test_dagger_round_labels_visited_states_and_fine_tunes(checkpoint, tiny_data
          "--train-steps", "2", "--batch-size", "4", "--eval-episodes", "1", "--eval-steps", "20", "--decay-lr", "1e-5",
          "--output-dir", tmp_path / "dagger"], tmp_path)
     history = json.loads((tmp_path / "dagger" / "dagger.json").read_text())["rounds"]
-    config = json.loads((Path(history[1]["checkpoint"]) / "config.json").read_text())
+    final = dagger.final_checkpoint(tmp_path / "dagger")
+    assert final == tmp_path / "dagger" / "round_01" / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((final / "config.json").read_text())
     assert config["scheduler_decay_lr"] == 1e-5  # the fine-tune decayed its rate
     assert [h["round"] for h in history] == [0, 1] and history[1]["segments"] == 3  # states 0, 20, 40
     episodes = rec.recorded_episodes(root)
     assert len(episodes) == 5 and episodes[-1]["key"].startswith("dagger-r01") and episodes[-1]["length"] == 10
-    assert (Path(history[1]["checkpoint"]) / "model.safetensors").is_file()
+    assert (final / "model.safetensors").is_file()

@@ -1,5 +1,5 @@
 """ilsrd-dagger reruns: a killed run resumes round by round, finished rounds are reused, other
-settings are refused, and a new policy's rollouts are labelled anew."""
+settings are refused, a moved output dir resumes, and a new policy's rollouts are labelled anew."""
 
 import json
 import os
@@ -98,6 +98,25 @@ def test_a_new_policy_labels_new_segments(checkpoint, finished, tmp_path, capsys
     assert f"round 1: 3 expert segments (3 new), dataset has {before + 3} episodes" in second
     new = [k for k in segment_keys(dataset, "dagger-r01") if f"-p{checkpoint_digest(other)[:8]}-" in k]
     assert len(new) == 3
+
+
+def test_the_output_dir_moves_alone_or_with_its_dataset_and_a_moved_dataset_alone_is_refused(
+        checkpoint, finished, tmp_path, capsys):
+    dataset, out, _ = finished
+    both = tmp_path / "both"
+    shutil.copytree(dataset, both / "ds")
+    shutil.copytree(out, both / "dagger")
+    again = [str(a) for a in argv(both / "ds", checkpoint, both / "dagger", "--rounds", "1", *EVAL)]
+    dagger.main(again)  # moved together
+    assert "round 1: done before" in capsys.readouterr().out
+    final = dagger.final_checkpoint(both / "dagger")  # round 1's or, after the test above, round 2's
+    assert final.is_relative_to(both / "dagger") and (final / "model.safetensors").is_file()
+    alone = tmp_path / "alone"
+    shutil.copytree(out, alone)
+    dagger.main([str(a) for a in argv(dataset, checkpoint, alone, "--rounds", "1", *EVAL)])  # the dataset stayed
+    assert "round 1: done before" in capsys.readouterr().out
+    err = refusal(argv(both / "ds", checkpoint, alone, "--rounds", "1", *EVAL), capsys)
+    assert f"other settings: --dataset-root {both / 'ds'} (that run: {dataset.resolve()})" in err
 
 
 @pytest.mark.parametrize("flag, value, match", [

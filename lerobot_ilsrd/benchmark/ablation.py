@@ -44,6 +44,7 @@ from ..envs import metrics
 from ..envs.task import EPISODE_STEPS
 from ..lerobot_cli import FINAL_CHECKPOINT, command, lerobot_train, offline_env
 from ..presets import preset_path
+from ..workflows.dagger import final_checkpoint
 from .protocols import HELDOUT_SEED, make_protocol
 from .run import evaluate, load_done
 
@@ -166,8 +167,7 @@ def train_run(name: str, variant: Variant, seed: int, args, run_dir: Path, stage
                   r["segment_steps"], "--train-steps", r["train_steps"], "--batch-size", r["batch_size"],
                   "--eval-episodes", 0, "--decay-lr", r["decay_lr"], "--workers", args.workers, "--num-workers",
                   args.num_workers, "--device", args.device), f"DAgger for {name}, seed {seed}", run_dir / "dagger.log")
-    rounds = json.loads((run_dir / "dagger" / "dagger.json").read_text())["rounds"]
-    return Path([e for e in rounds if e["round"] > 0 and "checkpoint" in e][-1]["checkpoint"])
+    return final_checkpoint(run_dir / "dagger")
 
 
 def derived_checkpoint(base: Path, overrides: dict, run_dir: Path) -> Path:

@@ -10,6 +10,8 @@ Resumable round by round: ``<output-dir>/dagger.json`` holds the settings and ev
 round (its starting and resulting checkpoints' digests, written atomically after each step), so
 a rerun with the same settings skips the rounds already done (``--rounds 2`` after ``--rounds 1``
 runs round 2 only), trains an interrupted round again from scratch, and refuses other settings.
+The output dir can move, alone or with the dataset (checkpoints are recorded relative to it, the
+dataset both absolutely and relative to it).
 A segment's key names the policy rolled out, the settings that shape segments, the round, the
 rollout seed and the step, so labelling resumes through the recorder and a new policy adds new
 segments.
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -30,14 +33,28 @@ import numpy as np
 from .. import parallel
 from ..dataset_tools import seeds as seed_ranges
 from ..dataset_tools.provenance import checkpoint_digest, settings_digest, write_atomic
-from ..envs.task import EPISODE_STEPS, GYM_ID
+from ..envs.task import EPISODE_STEPS
 from ..lerobot_cli import FINAL_CHECKPOINT, lerobot_train, offline_env
 
 STATE_FILE = "dagger.json"
 ROUND_SEED_STRIDE = 1000  # round r rolls the policy out from seeds seed + 1000·r + i
-# What a rerun must share with the run in --output-dir (not --rounds, nor the process counts or backend).
-RESUME_FLAGS = ("dataset_root", "repo_id", "policy_path", "rollouts", "rollout_steps", "label_every", "segment_steps",
+# What a rerun must share with the run in --output-dir (not --rounds, nor the process counts or
+# backend; the dataset is judged by `dataset_location`).
+RESUME_FLAGS = ("repo_id", "policy_path", "rollouts", "rollout_steps", "label_every", "segment_steps",
                 "train_steps", "batch_size", "eval_episodes", "eval_seed", "eval_steps", "seed", "device", "decay_lr")
+
+
+def final_checkpoint(output_dir: Path) -> Path:
+    """The last trained round's checkpoint of the run in `output_dir`."""
+    rounds = json.loads((output_dir / STATE_FILE).read_text())["rounds"]
+    return output_dir / [e for e in rounds if e["round"] > 0 and "checkpoint" in e][-1]["checkpoint"]
+
+
+def dataset_location(dataset_root: Path, output_dir: Path) -> dict:
+    """Where the dataset is, absolutely and relative to the output dir: a run is resumed with the
+    dataset at either, so the output dir can move alone or together with the dataset."""
+    root = dataset_root.resolve()
+    return {"dataset_root": str(root), "dataset_from_output_dir": os.path.relpath(root, output_dir.resolve())}
 
 
 def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int,
@@ -122,8 +139,8 @@ def train_round(r: int, checkpoint: Path, digest: str, settings, args) -> dict:
     print(f"round {r}: fine-tuning for {args.train_steps} steps", flush=True)
     out = fine_tune(checkpoint, args.repo_id, args.dataset_root, round_dir, args.train_steps, args.batch_size,
                     args.device, args.num_workers, args.decay_lr)
-    return {"round": r, "start": digest, "checkpoint": str(out), "digest": checkpoint_digest(out),
-            "segments": len(jobs), "new_segments": new, "episodes": n}
+    return {"round": r, "start": digest, "checkpoint": str(out.relative_to(args.output_dir)),
+            "digest": checkpoint_digest(out), "segments": len(jobs), "new_segments": new, "episodes": n}
 
 
 def run(args: argparse.Namespace, state: dict) -> list[dict]:
@@ -170,13 +187,13 @@ def resume_state(args: argparse.Namespace) -> tuple[dict | None, str | None]:
     """The run state for ``--output-dir`` (dagger.json's, or a new one), or None and why the
     output dir cannot be resumed with these arguments."""
     current = {name: getattr(args, name) for name in RESUME_FLAGS}
-    current["dataset_root"] = str(args.dataset_root.resolve())
     current["policy_path"] = checkpoint_digest(args.policy_path)  # its weights, wherever they are
+    location = dataset_location(args.dataset_root, args.output_dir)
     path = args.output_dir / STATE_FILE
     if not path.is_file():
         if any(args.output_dir.glob("round_*")):
             return None, f"--output-dir {args.output_dir} holds round_* folders but no {STATE_FILE}; choose another"
-        return {"settings": current, "policy_path": str(args.policy_path), "rounds": []}, None
+        return {"settings": current | location, "policy_path": str(args.policy_path), "rounds": []}, None
     try:
         state = json.loads(path.read_text())
     except json.JSONDecodeError as e:
@@ -187,9 +204,12 @@ def resume_state(args: argparse.Namespace) -> tuple[dict | None, str | None]:
     that_run = {**saved, "policy_path": f"{state['policy_path']}, other weights"}
     differ = [f"--{k.replace('_', '-')} {getattr(args, k)} (that run: {that_run.get(k)})"
               for k in RESUME_FLAGS if saved.get(k) != current[k]]
+    if not any(saved.get(k) == v for k, v in location.items()):
+        differ.insert(0, f"--dataset-root {args.dataset_root} (that run: {saved.get('dataset_root')})")
     if differ:
         return None, (f"--output-dir {args.output_dir} holds a run with other settings: {', '.join(differ)}; "
                       "rerun with that run's settings to resume it, or choose another --output-dir")
+    state["settings"] = saved | location  # where it is now, so the next move is judged from here
     return state, None
 
 

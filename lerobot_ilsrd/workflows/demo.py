@@ -39,6 +39,7 @@ from ..envs.metrics import wilson_interval
 from ..envs.task import EPISODE_STEPS
 from ..lerobot_cli import FINAL_CHECKPOINT, command, lerobot_train, offline_env
 from ..presets import preset_path
+from .dagger import final_checkpoint
 
 REPO_ID = "local/spacecraft_docking_demo"
 STAGES_FILE = "stages.json"
@@ -101,12 +102,6 @@ def train_command(preset: str, steps: int, dataset: Path, out: Path, args) -> li
     return lerobot_train(REPO_ID, dataset, out, config_path=preset_path(preset), options={
         "steps": steps, "save_freq": steps, "seed": args.seed, "num_workers": args.num_workers,
         "job_name": f"demo_{preset}", **({"batch_size": args.batch_size} if args.batch_size else {})})
-
-
-def final_ilsrd(out: Path) -> Path:
-    """The last DAgger round's checkpoint."""
-    rounds = json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]
-    return Path([r for r in rounds if r["round"] > 0 and "checkpoint" in r][-1]["checkpoint"])
 
 
 def write_report(out: Path, args, stages: Stages) -> str:
@@ -228,7 +223,7 @@ def main(argv=None) -> None:
         "--batch-size", args.batch_size or 64, "--eval-episodes", args.validation_episodes, "--eval-steps", steps,
         "--decay-lr", args.dagger_decay_lr,
         "--workers", args.workers, "--num-workers", args.num_workers))
-    ilsrd, bc = final_ilsrd(out), out / "train_vanilla_bc" / FINAL_CHECKPOINT
+    ilsrd, bc = final_checkpoint(out / "dagger"), out / "train_vanilla_bc" / FINAL_CHECKPOINT
     stages.run("lerobot_eval", command(
         "lerobot-eval", f"--policy.path={ilsrd}", "--env.type=spacecraft_docking", f"--env.episode_length={steps}",
         "--env.success_at_end=true", f"--eval.n_episodes={args.test_episodes}",
