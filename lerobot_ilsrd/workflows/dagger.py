@@ -47,7 +47,7 @@ RESUME_FLAGS = ("repo_id", "policy_path", "rollouts", "rollout_steps", "label_ev
 def final_checkpoint(output_dir: Path) -> Path:
     """The last trained round's checkpoint of the run in `output_dir`."""
     rounds = json.loads((output_dir / STATE_FILE).read_text())["rounds"]
-    return output_dir / [e for e in rounds if e["round"] > 0 and "checkpoint" in e][-1]["checkpoint"]
+    return output_dir / [e for e in rounds if e["round"] > 0][-1]["checkpoint"]
 
 
 def dataset_location(dataset_root: Path, output_dir: Path) -> dict:
