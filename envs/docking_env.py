@@ -12,6 +12,7 @@ from gymnasium import spaces
 from . import checks
 from . import dynamics as dyn
 from .orbits import sample_translation
+from .safety import make_filter
 from .task import GYM_ID, TASK, TaskDefinition
 
 STATUSES = ("running", "docked", "crashed", "diverged", "timeout")
@@ -74,6 +75,16 @@ class SpacecraftDockingEnv(gym.Env):
     The safe approach speed is ``v_max(d) = safe_speed + safe_speed_slope · n · d`` with
     d = ‖r − r̂‖ (as docking envs in the field, e.g. safe-autonomy-sims); violations are counted.
 
+    ## Safety filter
+    ``safety_filter="asif"`` puts run-time assurance between the action and the thrusters
+    (`safety.ThrustSafetyFilter`): from the *observed* state and the nominal model it edits the
+    clipped thrust as little as possible so that the deputy can always brake before the keep-out
+    sphere (plus ``safety_limits["keep_out_margin"]``) and approaches the port no faster than
+    √(v₀² + 2·a_s·d); torque passes through. ``info["filter_event"]`` is "pass", "edit" or
+    "backup" for the step; ``filter_interventions`` and ``filter_backups`` count the episode's
+    edited and backup steps. ``safety_limits`` (a dict) overrides `safety.SafetyLimits`' fields.
+    ``"none"`` (the default) leaves actions as they are.
+
     ## Rendering
     ``render_mode="rgb_array"``: a ``render_size``² RGB frame of the approach (see `render`).
 
@@ -127,6 +138,8 @@ class SpacecraftDockingEnv(gym.Env):
         thrust_gain: float | list[float] = 1.0,
         thrust_misalignment_deg: float = 0.0,
         thrust_misalignment_axis: tuple[float, float, float] = (1.0, 1.0, 1.0),
+        safety_filter: str = "none",
+        safety_limits: dict | None = None,
         render_size: int = 384,
     ):
         if render_mode is not None:
@@ -173,6 +186,8 @@ class SpacecraftDockingEnv(gym.Env):
         self.success_at_end = checks.boolean("success_at_end", success_at_end)
         self.obs_noise_std = checks.numbers("obs_noise_std", obs_noise_std, dyn.STATE_DIM, minimum=0, broadcast=True)
         self._noisy = bool(np.any(self.obs_noise_std > 0))
+        self._filter = make_filter(safety_filter, n, task.keep_out_radius, task.target_position, task.max_thrust,
+                                   safety_limits, self.obs_noise_std)
 
         limits = np.concatenate([self.max_thrust, self.max_torque])
         self.action_low, self.action_high = -limits, limits
@@ -203,6 +218,8 @@ class SpacecraftDockingEnv(gym.Env):
         self._docked_step: int | None = None
         self._terminal_status: str | None = None
         self._positions = [state[:3].copy()]  # the path, for render()
+        if self._filter is not None:
+            self._filter.reset()
         self._evaluate(state)
         info = self._info("docked" if self._docked else "running")
         return self._observe(state), info
@@ -213,6 +230,8 @@ class SpacecraftDockingEnv(gym.Env):
         if self._terminal_status is not None:
             raise RuntimeError(f"the episode has ended (status {self._terminal_status!r}); call reset()")
         a = self._check_action(action)
+        if self._filter is not None:  # from what the controller saw: the last observation
+            a = self._filter.filter(self._measured, a)
         previous = self._state
         state = self._plant.step(previous, a)
         self._state = state
@@ -316,7 +335,10 @@ class SpacecraftDockingEnv(gym.Env):
         if self._noisy:
             s = s + self.obs_noise_std * self.np_random.standard_normal(dyn.STATE_DIM)
             s[6:10] /= np.linalg.norm(s[6:10])
-        return {"agent_pos": s.astype(np.float32)}
+        observed = s.astype(np.float32)
+        if self._filter is not None:
+            self._measured = observed.astype(float)
+        return {"agent_pos": observed}
 
     def _info(self, status: str) -> dict[str, Any]:
         dist, speed, alpha, rate = self._terms
@@ -330,6 +352,9 @@ class SpacecraftDockingEnv(gym.Env):
             "clipped_action_steps": self._clipped_steps,
             # An int in every env (−1 until docked): vector envs stack info values per key.
             "docked_step": -1 if self._docked_step is None else self._docked_step,
+            "filter_event": "pass" if self._filter is None else self._filter.last_event,
+            "filter_interventions": 0 if self._filter is None else self._filter.interventions,
+            "filter_backups": 0 if self._filter is None else self._filter.backups,
         }
 
     # ------------------------------------------------------------------ rendering

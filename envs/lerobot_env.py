@@ -34,6 +34,10 @@ class SpacecraftDockingEnvConfig(EnvConfig):
     # lerobot-eval counts an episode a success if `is_success` was true at any step; true here
     # makes it the final state's (see the env's `success_at_end`).
     success_at_end: bool = False
+    # Run-time assurance between the policy and the thrusters (`safety`): "none" or "asif". On the
+    # env side, so it guards every policy type with the same code and needs no change to a
+    # checkpoint's processors, and it sees the observation the policy was given.
+    safety_filter: str = "none"
     extra_kwargs: dict = field(default_factory=dict)
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
@@ -73,5 +77,6 @@ class SpacecraftDockingEnvConfig(EnvConfig):
             "inertia_factor": self.inertia_factor,
             "terminate_on_dock": self.terminate_on_dock,
             "success_at_end": self.success_at_end,
+            "safety_filter": self.safety_filter,
             **self.extra_kwargs,
         }

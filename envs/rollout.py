@@ -35,6 +35,8 @@ class Trajectory:
     rewards: np.ndarray
     status: str
     docked_step: int | None
+    filter_interventions: int = 0  # steps whose thrust the env's safety filter edited
+    filter_backups: int = 0  # of those, steps its backup flew
 
 
 def _docked_step(info: dict) -> int | None:
@@ -101,4 +103,5 @@ def rollout_batch(envs: list[gym.Env], controller: BatchController, starts: list
             live[i] = not (terminated or truncated)
         t += 1
     return [Trajectory(np.asarray(s), np.asarray(o), np.asarray(a).reshape(-1, 6), np.asarray(r),
-                       info["status"], _docked_step(info)) for s, o, a, r, info in logs]
+                       info["status"], _docked_step(info), info.get("filter_interventions", 0),
+                       info.get("filter_backups", 0)) for s, o, a, r, info in logs]

@@ -29,7 +29,8 @@ def test_tiny_benchmark_writes_table_json_figures_and_resumes(checkpoint, tmp_pa
     for row in results["episodes"]:
         traj = np.load(out / row["trajectory"])
         assert len(traj["actions"]) == 60
-        expected = metrics.episode_metrics(traj["states"], traj["actions"], task)
+        expected = {**metrics.episode_metrics(traj["states"], traj["actions"], task),
+                    "collided": row["status"] == "crashed", "filter_interventions": 0, "filter_backups": 0}
         assert row["metrics"] == json.loads(json.dumps(expected))
     paper = make_protocol("paper", initial_states=1, runs=1)
     assert results["episodes"][0]["initial_state"] == list(paper.episodes[0].initial_state)

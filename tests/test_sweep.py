@@ -21,7 +21,7 @@ def test_tiny_sweep_writes_tables_and_figures_shares_the_nominal_level_and_resum
     text = (out / "sweep.md").read_text()
     for name in ("noise", "mass", "misalignment"):
         assert f"## `{name}`" in text and (out / f"fig_{name}.png").stat().st_size > 10_000
-    assert "| 0 (nominal) |" in text and "| 0.7 |" in text and "PD: docked [95 % CI]" in text
+    assert "| 0 (nominal) | PD |" in text and "| 0.7 | IL-SRD |" in text and "| collisions |" in text
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     # 3 sweeps × 2 levels, one of them nominal and shared: 4 distinct envs × 2 controllers × 2 episodes
     assert len(rows) == 16 and len({r["key"] for r in rows}) == 16

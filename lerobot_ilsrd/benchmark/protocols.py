@@ -15,7 +15,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gymnasium as gym
 
@@ -49,6 +49,14 @@ class Protocol:
 
     def make_env(self, episode_steps: int) -> gym.Env:
         return gym.make(GYM_ID, max_episode_steps=episode_steps, **self.env_kwargs)
+
+
+def with_safety_filter(protocol: Protocol, safety_filter: str) -> Protocol:
+    """The protocol flown behind the env's safety filter (`envs.safety`; "none": unchanged, so its
+    episodes keep their keys)."""
+    if safety_filter == "none":
+        return protocol
+    return replace(protocol, env_kwargs={**protocol.env_kwargs, "safety_filter": safety_filter})
 
 
 def paper_starts(count: int = 5) -> list[tuple[float, ...]]:

@@ -32,17 +32,29 @@ def cell(summary: dict, key: str, fmt: str) -> str:
     return text if s["n"] == summary["steps"]["n"] else f"{text} (n={s['n']})"
 
 
+def safety_cells(episodes: list[dict]) -> tuple[str, str, str]:
+    """Collisions with the chief (k/n), the safety filter's edited steps as a share of all steps
+    with their mean per episode, and its backup steps in all (from `ilsrd-benchmark` metrics)."""
+    steps = sum(e["steps"] for e in episodes)
+    edits = sum(e.get("filter_interventions", 0) for e in episodes)
+    share = f"{edits / steps:.2%} ({edits / len(episodes):.1f}/ep.)" if steps else "NA"
+    return (f"{sum(bool(e.get('collided')) for e in episodes)}/{len(episodes)}", share,
+            str(sum(e.get("filter_backups", 0) for e in episodes)))
+
+
 def table(rows: dict[str, list[dict]]) -> str:
-    """Markdown table: one row per controller label, mean ± std over its episodes."""
+    """Markdown table: one row per controller label, mean ± std over its episodes, then the
+    docking rates, collisions and what the safety filter did."""
     head = ("| Metrics | " + " | ".join(c[1] for c in COLUMNS)
-            + " | docked at the end [95 % CI] | docked at any step |")
-    lines = [head, "|" + "---|" * (len(COLUMNS) + 3)]
+            + " | docked at the end [95 % CI] | docked at any step | collisions | filter: edited steps | "
+              "filter: backup steps |")
+    lines = [head, "|" + "---|" * (len(COLUMNS) + 6)]
     for label, episodes in rows.items():
         s = metrics.summarize(episodes)
         lo, hi = s["success_interval"]
         lines.append(f"| {label} | " + " | ".join(cell(s, k, f) for k, _, f in COLUMNS)
                      + f" | {s['success_rate']:.0%} [{lo:.0%}, {hi:.0%}] ({len(episodes)} ep.) "
-                     f"| {s['docked_any_step_rate']:.0%} |")
+                     f"| {s['docked_any_step_rate']:.0%} | " + " | ".join(safety_cells(episodes)) + " |")
     return "\n".join(lines)
 
 

@@ -7,6 +7,11 @@ s<seed>-<key>.npz``, ``results.json`` (this command's episodes plus per-controll
 digest of everything that determines it (`episode_settings`), so a rerun into the same output
 dir reuses exactly the episodes it would compute again — an interrupted run resumes — and
 computes the rest; the report and results.json hold only the current command's episodes.
+
+``--safety-filter none,asif`` runs every controller once per mode, side by side: with ``asif``
+the env's run-time assurance (`lerobot_ilsrd.envs.safety`) sits between the controller and the
+thrusters, and the row is labelled "<controller> + ASIF"; each episode records the filter's
+interventions and backup steps, and every table counts collisions with the chief.
 """
 
 from __future__ import annotations
@@ -27,9 +32,10 @@ from ..dataset_tools.provenance import (CorruptFileError, append_jsonl, checkpoi
 from ..dataset_tools import seeds
 from ..envs import metrics
 from ..envs.rollout import Trajectory, rollout, rollout_batch
+from ..envs.safety import SAFETY_FILTERS
 from . import report
 from ..controllers.registry import CONTROLLERS, make_controller, parse_checkpoints
-from .protocols import HELDOUT_SEED, PROTOCOLS, Episode, Protocol, make_protocol
+from .protocols import HELDOUT_SEED, PROTOCOLS, Episode, Protocol, make_protocol, with_safety_filter
 
 EPISODES_FILE = "episodes.jsonl"
 
@@ -44,7 +50,12 @@ def episode_settings(protocol: Protocol, episode: Episode, name: str, checkpoint
 
 def load_done(out: Path) -> dict[str, dict]:
     """The finished episodes in `out` by key (raises `CorruptFileError` for a corrupt line)."""
-    return {r["key"]: r for r in read_jsonl(out / EPISODES_FILE) if "key" in r}  # keyless: older format
+    done = {r["key"]: r for r in read_jsonl(out / EPISODES_FILE) if "key" in r}  # keyless: older format
+    for r in done.values():  # rows written before the safety columns: no filter ran
+        r["metrics"].setdefault("collided", r["status"] == "crashed")
+        r["metrics"].setdefault("filter_interventions", 0)
+        r["metrics"].setdefault("filter_backups", 0)
+    return done
 
 
 def save_episode(out: Path, key: str, settings: dict, traj: Trajectory, task) -> dict:
@@ -54,7 +65,9 @@ def save_episode(out: Path, key: str, settings: dict, traj: Trajectory, task) ->
     # initial_state: where it started (for the heldout protocol, drawn by the env from the seed)
     row = {"key": key, **settings, "initial_state": traj.states[0].tolist(), "status": traj.status,
            "trajectory": str(path.relative_to(out)),
-           "metrics": metrics.episode_metrics(traj.states, traj.actions, task)}
+           "metrics": {**metrics.episode_metrics(traj.states, traj.actions, task),
+                       "collided": traj.status == "crashed", "filter_interventions": traj.filter_interventions,
+                       "filter_backups": traj.filter_backups}}
     append_jsonl(out / EPISODES_FILE, row)
     return row
 
@@ -107,7 +120,8 @@ def evaluate(name: str, checkpoint: Path | None, protocol: Protocol, out: Path, 
         task = metrics.DockingTask.from_env(env)
         controller = make_controller(name, env, checkpoint)
         bar = tqdm(total=len(protocol.episodes), initial=len(protocol.episodes) - len(todo),
-                   desc=f"{protocol.name}: {CONTROLLERS[name].label}", unit="ep")
+                   desc=f"{protocol.name}: {row_label(name, protocol.env_kwargs.get('safety_filter', 'none'))}",
+                   unit="ep")
         if hasattr(controller, "act_batch"):
             def finished():
                 for i in range(0, len(todo), batch_size):
@@ -126,14 +140,20 @@ def evaluate(name: str, checkpoint: Path | None, protocol: Protocol, out: Path, 
     return [{**done[keys[e.index]], "index": e.index} for e in protocol.episodes]
 
 
+def row_label(name: str, safety_filter: str) -> str:
+    """A table row's label: the controller's, with the safety filter it flew behind."""
+    label = CONTROLLERS[name].label
+    return label if safety_filter == "none" else f"{label} + {safety_filter.upper()}"
+
+
 def write_outputs(out: Path, protocols: list[Protocol], rows: dict[str, dict[str, list[dict]]],
                   args_record: dict) -> str:
-    """report.md, results.json and the figures from `rows[protocol][controller]` (this command's)."""
+    """report.md, results.json and the figures from `rows[protocol][row label]` (this command's)."""
     sections = [f"# lerobot-ilsrd benchmark\n\nGenerated {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. "
                 f"Command settings: `{json.dumps(args_record)}`.\n"]
     summaries = {}
     for protocol in protocols:
-        by_label = {CONTROLLERS[name].label: eps for name, eps in rows[protocol.name].items()}
+        by_label = rows[protocol.name]
         per_label = {label: [r["metrics"] for r in eps] for label, eps in by_label.items()}
         summaries[protocol.name] = {label: metrics.summarize(m) for label, m in per_label.items()}
         sections.append(f"## Protocol `{protocol.name}` ({len(protocol.episodes)} episodes per controller, "
@@ -166,22 +186,29 @@ def add_controller_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                    help="checkpoint of a learned controller, e.g. "
                         "ilsrd=outputs/dagger/round_03/checkpoints/last/pretrained_model")
+    p.add_argument("--safety-filter", default="none",
+                   help=f"comma list of {','.join(SAFETY_FILTERS)}: every controller flies once behind each "
+                        "(asif: the env's run-time assurance, lerobot_ilsrd.envs.safety)")
 
 
-def comma_list(p: argparse.ArgumentParser, value: str, kind: str, known) -> list[str]:
-    """The names of a ``--<kind>s`` comma list, each one of `known` (else a parser error)."""
+def comma_list(p: argparse.ArgumentParser, value: str, kind: str, known, flag: str | None = None) -> list[str]:
+    """The names of a comma list given to `flag` (default ``--<kind>s``), each one of `known`
+    (else a parser error)."""
+    flag = flag or f"--{kind}s"
     names = [c.strip() for c in value.split(",") if c.strip()]
     if not names:
-        p.error(f"--{kind}s: no {kind} given; choose from {','.join(known)}")
+        p.error(f"{flag}: no {kind} given; choose from {','.join(known)}")
     for c in names:
         if c not in known:
-            p.error(f"--{kind}s: unknown {kind} {c!r}; choose from {','.join(known)}")
+            p.error(f"{flag}: unknown {kind} {c!r}; choose from {','.join(known)}")
     return names
 
 
 def resolve_controllers(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """args.controllers as a checked list and args.checkpoints as {name: path}."""
+    """args.controllers as a checked list, args.checkpoints as {name: path} and args.safety_filters
+    as a checked list."""
     args.controllers = comma_list(p, args.controllers, "controller", CONTROLLERS)
+    args.safety_filters = comma_list(p, args.safety_filter, "safety filter", SAFETY_FILTERS, "--safety-filter")
     try:
         args.checkpoints = parse_checkpoints(args.checkpoint, args.controllers)
     except ValueError as e:
@@ -243,10 +270,10 @@ def main(argv=None) -> None:
                                seed=args.seed, noise_scale=args.noise_scale, mass_factor=args.mass_factor,
                                inertia_factor=args.inertia_factor) for name in args.protocols]
     try:
-        rows = {protocol.name: {name: evaluate(name, args.checkpoints.get(name), protocol, args.output_dir,
-                                               args.episode_steps, args.batch_size, done, args.workers,
-                                               args.backend, args.ray_address)
-                                for name in args.controllers} for protocol in protocols}
+        rows = {protocol.name: {row_label(name, mode): evaluate(
+                    name, args.checkpoints.get(name), with_safety_filter(protocol, mode), args.output_dir,
+                    args.episode_steps, args.batch_size, done, args.workers, args.backend, args.ray_address)
+                    for mode in args.safety_filters for name in args.controllers} for protocol in protocols}
     except (parallel.WorkerLost, parallel.BackendUnavailable) as e:
         sys.exit(f"ilsrd-benchmark: error: {e}; the finished episodes are saved, rerun the same command to resume")
     record = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "checkpoints"}

@@ -14,7 +14,8 @@ seeds by default; paired across levels and controllers). Writes into ``--output-
 rate with its 95 % interval and ATTP against the level, one line per controller), and the
 benchmark's ``episodes.jsonl`` and trajectories, under the benchmark's episode keys: a rerun
 resumes, the nominal level is computed once for all sweeps, and an ``ilsrd-benchmark``
-heldout run in the same folder (same seeds and steps) is reused.
+heldout run in the same folder (same seeds and steps) is reused. ``--safety-filter none,asif``
+adds a row per controller flown behind the env's run-time assurance ("<controller> + ASIF").
 """
 
 from __future__ import annotations
@@ -27,13 +28,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
-from ..controllers.registry import CONTROLLERS
 from ..dataset_tools import seeds
 from ..dataset_tools.provenance import CorruptFileError, checkpoint_digest, write_atomic
 from ..envs import metrics
 from ..envs.task import EPISODE_STEPS
-from .protocols import HELDOUT_SEED, SENSOR_NOISE_STD, Episode, Protocol
-from .run import add_controller_arguments, comma_list, evaluate, load_done, resolve_controllers
+from .protocols import HELDOUT_SEED, SENSOR_NOISE_STD, Episode, Protocol, with_safety_filter
+from .report import safety_cells
+from .run import add_controller_arguments, comma_list, evaluate, load_done, resolve_controllers, row_label
 
 
 @dataclass(frozen=True)
@@ -62,25 +63,29 @@ SWEEPS = {
 
 
 def point_summary(rows: list[dict]) -> dict:
-    """Docked count, rate and 95 % interval, ATTP and ATRP (mean ± std) of one level's episodes."""
-    s = metrics.summarize([r["metrics"] for r in rows])
+    """Docked count, rate and 95 % interval, collisions, ATTP and ATRP (mean ± std) and the
+    safety filter's cells (`report.safety_cells`) of one level's episodes."""
+    episodes = [r["metrics"] for r in rows]
+    s = metrics.summarize(episodes)
+    collisions, edited, backups = safety_cells(episodes)
     return {"episodes": len(rows), "docked": round(s["success_rate"] * len(rows)), "success_rate": s["success_rate"],
-            "success_interval": s["success_interval"], "attp": s["ttp"]["mean"], "attp_std": s["ttp"]["std"],
-            "atrp": s["trp"]["mean"], "atrp_std": s["trp"]["std"]}
+            "success_interval": s["success_interval"], "collisions": sum(bool(e["collided"]) for e in episodes),
+            "attp": s["ttp"]["mean"], "attp_std": s["ttp"]["std"], "atrp": s["trp"]["mean"], "atrp_std": s["trp"]["std"],
+            "filter_edited": edited, "filter_backups": int(backups)}
 
 
 def table(sweep: Sweep, summaries: dict[str, dict[float, dict]]) -> str:
-    """One row per level; per controller: docked k/n [95 % CI] and ATTP / ATRP means."""
-    labels = list(summaries)
-    head = f"| {sweep.label} | " + " | ".join(f"{c}: docked [95 % CI] | {c}: ATTP | {c}: ATRP" for c in labels) + " |"
-    lines = [head, "|---|" + "---|---|---|" * len(labels)]
+    """One row per level and controller: docked k/n [95 % CI], collisions, ATTP / ATRP means and
+    what the safety filter did."""
+    lines = [f"| {sweep.label} | controller | docked [95 % CI] | collisions | ATTP | ATRP | filter: edited steps | "
+             "filter: backup steps |", "|---|---|---|---|---|---|---|---|"]
     for level in sweep.levels:
-        cells = []
-        for label in labels:
-            p = summaries[label][level]
+        for label, points in summaries.items():
+            p = points[level]
             lo, hi = p["success_interval"]
-            cells.append(f"{p['docked']}/{p['episodes']} [{lo:.0%}, {hi:.0%}] | {p['attp']:.3g} | {p['atrp']:.3g}")
-        lines.append(f"| {level:g}{' (nominal)' if level == sweep.nominal else ''} | " + " | ".join(cells) + " |")
+            lines.append(f"| {level:g}{' (nominal)' if level == sweep.nominal else ''} | {label} | "
+                         f"{p['docked']}/{p['episodes']} [{lo:.0%}, {hi:.0%}] | {p['collisions']}/{p['episodes']} | "
+                         f"{p['attp']:.3g} | {p['atrp']:.3g} | {p['filter_edited']} | {p['filter_backups']} |")
     return "\n".join(lines)
 
 
@@ -185,7 +190,7 @@ def main(argv=None) -> None:
     except CorruptFileError as e:
         sys.exit(f"ilsrd-sweep: error: {e}")
     episodes = tuple(Episode(i, args.seed + i) for i in range(args.episodes))
-    record = {"controllers": args.controllers, "sweeps": {n: list(s.levels) for n, s in args.sweep_defs.items()},
+    record = {"controllers": args.controllers, "safety_filters": args.safety_filters, "sweeps": {n: list(s.levels) for n, s in args.sweep_defs.items()},
               "episodes": args.episodes, "seed": args.seed, "episode_steps": args.episode_steps,
               "checkpoints": {k: {"path": str(v), "digest": checkpoint_digest(v)} for k, v in args.checkpoints.items()}}
     sections = [f"# Robustness sweeps\n\nGenerated {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC: "
@@ -194,11 +199,11 @@ def main(argv=None) -> None:
     results = {}
     for name, sweep in args.sweep_defs.items():
         summaries = {}
-        for controller in args.controllers:
-            label = CONTROLLERS[controller].label
+        for controller, mode in ((c, m) for m in args.safety_filters for c in args.controllers):
+            label = row_label(controller, mode)
             summaries[label] = {}
             for level in sweep.levels:
-                protocol = sweep.protocol(level, episodes)
+                protocol = with_safety_filter(sweep.protocol(level, episodes), mode)
                 print(f"[sweep] {name} = {level:g}: {label}", file=sys.stderr, flush=True)
                 rows = evaluate(controller, args.checkpoints.get(controller), protocol, out, args.episode_steps,
                                 args.batch_size, done, args.workers)
