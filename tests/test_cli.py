@@ -14,9 +14,9 @@ def test_lerobot_train_writes_an_ilsrd_checkpoint(checkpoint):
     assert json.loads((checkpoint / "config.json").read_text())["type"] == "ilsrd"
 
 
-def test_lerobot_eval_runs_the_checkpoint_in_the_env(checkpoint, tmp_path):
+def test_lerobot_eval_runs_the_checkpoint_in_the_env_behind_the_safety_filter(checkpoint, tmp_path):
     run([BIN / "lerobot-eval", f"--policy.path={checkpoint}", "--env.type=spacecraft_docking",
-         "--env.episode_length=20", "--eval.n_episodes=2", "--eval.batch_size=2", "--policy.device=cpu",
+         "--env.safety_filter=asif", "--env.episode_length=20", "--eval.n_episodes=2", "--eval.batch_size=2", "--policy.device=cpu",
          f"--output_dir={tmp_path / 'eval'}"], tmp_path)
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2 and list((tmp_path / "eval" / "videos").rglob("*.mp4"))
