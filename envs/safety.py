@@ -110,27 +110,32 @@ class ThrustSafetyFilter:
     def constraint_rows(self, measured_state: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Rows (A, b) of A·u ≤ b (keep-out, then approach speed) at this state, or None where the
         keep-out barrier is undefined (inside the inflated sphere)."""
+        rows = self._rows(measured_state.tolist())
+        return None if rows is None else (np.array([rows[0], rows[2]]), np.array([rows[1], rows[3]]))
+
+    def _rows(self, s: list) -> tuple | None:
+        """`constraint_rows` in plain floats (the hot path): (a₁, b₁, a₂, b₂)."""
         lim = self.limits
-        p, v = measured_state[0:3], measured_state[3:6]
-        rho = math.sqrt(p @ p)
+        x, y, z, vx, vy, vz = s[0:6]
+        rho = math.sqrt(x * x + y * y + z * z)
         if rho <= self.radius:
             return None
-        f = np.array(dyn.cw_free_acceleration(measured_state, self.n))
-        p_hat = p / rho
-        rho_dot = p_hat @ v
-        vv = v @ v
+        fx, fy, fz = dyn.cw_free_acceleration(s, self.n)
+        px, py, pz = x / rho, y / rho, z / rho
+        rho_dot = px * vx + py * vy + pz * vz
+        vv = vx * vx + vy * vy + vz * vz
         root = math.sqrt(2.0 * lim.braking_accel * (rho - self.radius))
         h1 = root + rho_dot - self.speed_margin
         # ḣ₁ = a_b·ρ̇/root + ρ̈,  ρ̈ = (‖v‖² − ρ̇²)/ρ + p̂·(f + u);  ḣ₁ ≥ −γ₁h₁  ⇔  −p̂·u ≤ b₁
         b1 = lim.keep_out_gain * h1 + lim.braking_accel * rho_dot / max(root, 1e-12) + (vv - rho_dot ** 2) / rho \
-            + p_hat @ f
-        e = p - self.target
-        d = math.sqrt(e @ e)
-        d_dot = (e @ v) / d if d > 1e-9 else -math.sqrt(vv)
+            + px * fx + py * fy + pz * fz
+        ex, ey, ez = x - self.target[0], y - self.target[1], z - self.target[2]
+        d = math.sqrt(ex * ex + ey * ey + ez * ez)
+        d_dot = (ex * vx + ey * vy + ez * vz) / d if d > 1e-9 else -math.sqrt(vv)
         h2 = lim.port_speed ** 2 + 2.0 * lim.approach_accel * d - vv
         # ḣ₂ = 2·a_s·ḋ − 2·v·(f + u);  ḣ₂ ≥ −γ₂h₂  ⇔  v·u ≤ b₂
-        b2 = lim.approach_accel * d_dot - v @ f + 0.5 * lim.speed_gain * h2
-        return np.stack([-p_hat, v]), np.array([b1, b2])
+        b2 = lim.approach_accel * d_dot - (vx * fx + vy * fy + vz * fz) + 0.5 * lim.speed_gain * h2
+        return (-px, -py, -pz), b1, (vx, vy, vz), b2
 
     def backup(self, measured_state: np.ndarray) -> np.ndarray:
         """The largest purely radial outward thrust within the box (N/kg, LVLH)."""
@@ -140,26 +145,27 @@ class ThrustSafetyFilter:
 
     def filter(self, measured_state: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The action with its thrust made safe (`action` must already lie within the limits)."""
-        u = action[:3]
-        rows = self.constraint_rows(measured_state)
-        if rows is not None and np.all(rows[0] @ u <= rows[1]):
-            self.last_event = "pass"
-            return action
-        if rows is None:
-            safe, solved = None, False
-        else:
-            A, b = rows
-            safe, _, flag, _ = self._solve(self._H, -u, A, np.r_[self.u_max, b], self._lower, self._sense)
+        rows = self._rows(measured_state.tolist())
+        if rows is not None:
+            ux, uy, uz = action[:3].tolist()
+            a1, b1, a2, b2 = rows
+            if a1[0] * ux + a1[1] * uy + a1[2] * uz <= b1 and a2[0] * ux + a2[1] * uy + a2[2] * uz <= b2:
+                self.last_event = "pass"
+                return action
+            safe, _, flag, _ = self._solve(self._H, -action[:3], np.array([a1, a2]), np.r_[self.u_max, b1, b2],
+                                           self._lower, self._sense)
             solved = flag in (_SOLVED, _SOFT_RELAXED)
             self.relaxed += flag == _SOFT_RELAXED
+        else:
+            solved = False
         self.interventions += 1
-        if not solved:
+        if solved:
+            self.last_event = "edit"
+            safe = np.clip(safe, -self.u_max, self.u_max)  # DAQP meets bounds to its tolerance only
+        else:
             self.backups += 1
             self.last_event = "backup"
             safe = self.backup(measured_state)
-        else:
-            self.last_event = "edit"
-            safe = np.clip(safe, -self.u_max, self.u_max)  # DAQP meets bounds to its tolerance only
         out = np.array(action, dtype=float)
         out[:3] = safe
         return out

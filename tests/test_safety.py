@@ -11,6 +11,7 @@ import pytest
 import lerobot_ilsrd  # noqa: F401
 from lerobot_ilsrd.benchmark import run as bench
 from lerobot_ilsrd.benchmark.protocols import SENSOR_NOISE_STD
+from lerobot_ilsrd.controllers.ram import RamController
 from lerobot_ilsrd.dataset_tools.mpc import MPCExpert
 from lerobot_ilsrd.envs import dynamics as dyn
 from lerobot_ilsrd.envs.checks import ConfigFieldError
@@ -20,18 +21,6 @@ from lerobot_ilsrd.envs.safety import SafetyLimits, make_filter
 from lerobot_ilsrd.envs.task import TASK
 
 KEEP_OUT = TASK.keep_out_radius
-
-
-class Kamikaze:
-    """Full thrust, all the time, towards a 2 m/s straight-line approach at the chief's centre."""
-
-    def reset(self):
-        pass
-
-    def act(self, observed_state):
-        p, v = observed_state[:3], observed_state[3:6]
-        w = -2.0 * p / np.linalg.norm(p) - v
-        return np.r_[0.2 * w / np.abs(w).max(), 1.0, -1.0, 0.5]
 
 
 def nominal_filter(**limits):
@@ -64,7 +53,7 @@ def test_a_controller_aimed_at_the_chief_never_enters_the_sphere_with_the_filter
     for mode in ("none", "asif"):
         env = gym.make("SpacecraftDocking-v0", safety_filter=mode, obs_noise_std=noise, max_episode_steps=600)
         for k, s in enumerate(starts):
-            traj = rollout(env, Kamikaze(), seed=k, options={"initial_state": s})
+            traj = rollout(env, RamController(), seed=k, options={"initial_state": s})
             closest = np.linalg.norm(traj.states[:, :3], axis=1).min()
             if mode == "none":
                 assert traj.status == "crashed", (k, traj.status)

@@ -81,6 +81,12 @@ def _pd(env, checkpoint):
     return PDController.from_env(env)
 
 
+def _ram(env, checkpoint):
+    from .ram import RamController
+
+    return RamController.from_env(env)
+
+
 def _lerobot_policy(env, checkpoint):
     from .policy import PolicyController
 
@@ -97,6 +103,7 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "mpc": ControllerSpec(_mpc, "MPC"),
     "pid": ControllerSpec(_pid, "PID"),
     "pd": ControllerSpec(_pd, "PD"),
+    "ram": ControllerSpec(_ram, "Ram (aimed at the chief)"),
     "bc": ControllerSpec(_lerobot_policy, "Vanilla BC", "vanilla_bc"),
     "ilsrd": ControllerSpec(_lerobot_policy, "IL-SRD", "ilsrd"),
     "sac": ControllerSpec(_rl, "SAC", "sac"),

@@ -225,8 +225,61 @@ def bench_scaling(episodes: int = 12, steps: int = 400, no_ops: int = 200) -> di
     return out
 
 
+def _filter_step_times(env: gym.Env, controller, seed: int, options: dict | None = None) -> tuple[list, list]:
+    """Wall times (s) of the env's safety filter on every step of one episode, split into the
+    steps it passed and the steps it edited (or backed up)."""
+    from lerobot_ilsrd.envs.rollout import rollout
+
+    safety = env.unwrapped._filter
+    inner, times = safety.filter, {"pass": [], "edit": []}
+
+    def timed(measured, action):
+        t0 = time.perf_counter()
+        out = inner(measured, action)
+        times["pass" if safety.last_event == "pass" else "edit"].append(time.perf_counter() - t0)
+        return out
+
+    safety.filter = timed
+    try:
+        rollout(env, controller, seed=seed, options=options)
+    finally:
+        del safety.filter
+    return times["pass"], times["edit"]
+
+
+def bench_safety(episodes: int = 5) -> dict[str, tuple[float, str]]:
+    """Cost of the `asif` safety filter per control step: on MPC episodes (validation seeds,
+    nominal: it passes every command) and on the ram controller aimed at the chief (it edits
+    most steps), median and p99; and the env's stepping rate with and without it."""
+    from lerobot_ilsrd.controllers.ram import RamController
+    from lerobot_ilsrd.dataset_tools import seeds
+    from lerobot_ilsrd.dataset_tools.mpc import MPCExpert
+
+    env = gym.make(GYM_ID, safety_filter="asif")
+    passed, edited = [], []
+    mpc = MPCExpert.from_env(env)
+    for k in range(episodes):
+        p, e = _filter_step_times(env, mpc, seeds.first("validation") + k)
+        passed += p
+        edited += e
+    for k in range(episodes):
+        start = np.r_[0.0, 20.0 + 5 * k, 0.0, 0.0, -0.3, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        p, e = _filter_step_times(env, RamController.from_env(env), k, {"initial_state": start})
+        passed += p
+        edited += e
+    out = {"safety_filter_pass_steps": (len(passed), "steps"), "safety_filter_edited_steps": (len(edited), "steps")}
+    for name, times in (("pass", passed), ("edit", edited), ("all", passed + edited)):
+        out[f"safety_filter_{name}_median"] = (np.median(times) * 1e3, "ms")
+        out[f"safety_filter_{name}_p99"] = (np.percentile(times, 99) * 1e3, "ms")
+    action = np.array([0.05, -0.05, 0.02, 1.0, -1.0, 0.5], dtype=np.float32)
+    for mode in ("none", "asif"):
+        out[f"env_step_throughput_safety_filter_{mode}"] = (
+            _env_steps_per_second(gym.make(GYM_ID, safety_filter=mode).unwrapped, action), "steps/s")
+    return out
+
+
 SECTIONS = {"env": bench_env, "mpc": bench_mpc, "record": bench_record, "policy": bench_policy,
-            "scaling": bench_scaling}
+            "scaling": bench_scaling, "safety": bench_safety}
 
 
 def main(argv=None) -> None:
