@@ -54,7 +54,9 @@ class SafetyLimits:
     """The filter's constraint parameters, validated (units: m, m/s, N/kg, 1/s)."""
 
     keep_out_margin: float = 0.05  # m added to the keep-out radius: 5σ of the disturbed protocol's 1 cm sensor noise
-    braking_accel: float = 0.1  # N/kg, a_b: the deceleration the keep-out barrier assumes is available
+    # N/kg, a_b: the deceleration the keep-out barrier assumes is available. Chosen on validation seeds
+    # 100000-100019: at 0.1 the MPC's 20 nominal episodes pass untouched; at 0.05 all 20 are edited.
+    braking_accel: float = 0.1
     keep_out_gain: float = 1.0  # 1/s, γ₁
     port_speed: float = 0.05  # m/s, v₀: the speed limit at the port
     approach_accel: float = 0.1  # N/kg, a_s: v_max(d) = √(v₀² + 2·a_s·d)

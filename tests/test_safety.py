@@ -12,6 +12,7 @@ import lerobot_ilsrd  # noqa: F401
 from lerobot_ilsrd.benchmark import run as bench
 from lerobot_ilsrd.benchmark.protocols import SENSOR_NOISE_STD
 from lerobot_ilsrd.controllers.ram import RamController
+from lerobot_ilsrd.dataset_tools import seeds
 from lerobot_ilsrd.dataset_tools.mpc import MPCExpert
 from lerobot_ilsrd.envs import dynamics as dyn
 from lerobot_ilsrd.envs.checks import ConfigFieldError
@@ -70,7 +71,7 @@ def test_mpc_docks_untouched_behind_the_filter():
     runs = {}
     for mode in ("none", "asif"):
         env = gym.make("SpacecraftDocking-v0", safety_filter=mode, terminate_on_dock=True)
-        runs[mode] = rollout(env, MPCExpert.from_env(env), seed=300004)
+        runs[mode] = rollout(env, MPCExpert.from_env(env), seed=seeds.first("validation"))
     assert runs["asif"].status == "docked" and runs["asif"].filter_interventions == 0
     np.testing.assert_array_equal(runs["asif"].states, runs["none"].states)
 
