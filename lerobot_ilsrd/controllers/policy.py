@@ -26,6 +26,8 @@ class PolicyController:
         cfg.device = device
         self.policy = make_policy(cfg, env_cfg=SpacecraftDockingEnvConfig())
         self.policy.eval()
+        if hasattr(self.policy, "trace_inference"):  # ilsrd: its network as a TorchScript trace (~40% of a step)
+            self.policy.trace_inference()
         self.preprocessor, self.postprocessor = make_pre_post_processors(
             policy_cfg=cfg, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": device}})
         self._to_batch = preprocess_observation

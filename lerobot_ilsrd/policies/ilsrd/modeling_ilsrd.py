@@ -9,6 +9,7 @@ with P_ADT (in every layer, as ACT, or once at the input, as the paper: `positio
 
 from __future__ import annotations
 
+import warnings
 from collections import deque
 
 import torch
@@ -129,6 +130,17 @@ class ILSRD(nn.Module):
         return self.head(out), aux, (mu, log_var)
 
 
+class _DenseChunk(nn.Module):
+    """`ILSRDPolicy.dense_chunk` as a module, to be traced."""
+
+    def __init__(self, policy: "ILSRDPolicy"):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, state: Tensor) -> Tensor:
+        return self.policy.dense_chunk(state)
+
+
 def densify(knots: Tensor, stride: int, start: Tensor | None = None) -> Tensor:
     """Linear interpolation of knots (B, n, D) spaced `stride` steps apart to every step.
 
@@ -162,6 +174,7 @@ class ILSRDPolicy(PreTrainedPolicy):
         """`dataset_stats`, when passed (lerobot-train passes the training dataset's, None if it has
         none), must hold the state and action mean/std."""
         super().__init__(config)
+        self._trace_enabled, self._traced = False, {}  # see `trace_inference`; a plain dict, outside the module tree
         config.validate_features()
         self.config = config
         self.model = ILSRD(config)
@@ -251,16 +264,49 @@ class ILSRDPolicy(PreTrainedPolicy):
         return torch.cat([thrust, torque], dim=-1).clamp(-self.action_limit, self.action_limit)
 
     # ------------------------------------------------------------------ inference
-    @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """Dense chunk (B, horizon, D) of normalised actions (or states, for state targets)."""
-        if self.training:  # eval() walks every module: a fifth of a batched step's cost
-            self.eval()
-        state = batch[OBS_STATE]
+    def dense_chunk(self, state: Tensor) -> Tensor:
+        """Dense chunk (B, horizon, D) of normalised actions (or states, for state targets) from
+        the normalised state (B, 13), z = 0: the function `predict_action_chunk` evaluates and
+        `ilsrd-export` exports."""
         chunk = self.model(state, self._unnorm_state(state))[0]
         if self.config.prediction == "state":
             return densify(chunk, self.config.chunk_stride, start=state)
         return densify(self._decode_action(chunk), self.config.chunk_stride)
+
+    def train(self, mode: bool = True):
+        if mode != self.training:
+            self._traced.clear()  # a trace holds eval-mode control flow
+        return super().train(mode)
+
+    def _apply(self, fn, *args, **kwargs):
+        self._traced.clear()  # a trace holds the device and dtype it was made with
+        return super()._apply(fn, *args, **kwargs)
+
+    def trace_inference(self, enabled: bool = True) -> None:
+        """Evaluate `dense_chunk` in predict_action_chunk through a TorchScript trace (made on
+        first use, sharing the weights, any batch size; made again after train() or a move):
+        the same operations without the Python dispatch of ~40 module calls, which is most of a
+        batch-1 step on CPU. Off by default, as forward hooks inside the network see no traced
+        call; `PolicyController` turns it on."""
+        self._trace_enabled = enabled
+        self._traced.clear()
+
+    def _traced_dense_chunk(self) -> torch.jit.ScriptModule:
+        if "dense_chunk" not in self._traced:
+            with warnings.catch_warnings():  # shape reads inside torch's attention, constant here
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                self._traced["dense_chunk"] = torch.jit.trace(
+                    _DenseChunk(self), self.state_mean.new_zeros(2, dyn.STATE_DIM), check_trace=False)
+        return self._traced["dense_chunk"]
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """`dense_chunk` of the batch's normalised state (B, 13) → (B, horizon, D), traced if
+        `trace_inference` is on."""
+        if self.training:  # eval() walks every module: a fifth of a batched step's cost
+            self.eval()
+        state = batch[OBS_STATE]
+        return self._traced_dense_chunk()(state) if self._trace_enabled else self.dense_chunk(state)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

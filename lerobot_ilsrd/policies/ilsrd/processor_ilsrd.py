@@ -22,10 +22,15 @@ class ClipActionProcessorStep(PolicyActionProcessorStep):
     low: list[float] = field(default_factory=list)
     high: list[float] = field(default_factory=list)
 
+    def __post_init__(self):
+        self._bounds: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}  # per (dtype, device), built once
+
     def action(self, action: PolicyAction) -> PolicyAction:
-        low = torch.as_tensor(self.low, dtype=action.dtype, device=action.device)
-        high = torch.as_tensor(self.high, dtype=action.dtype, device=action.device)
-        return torch.clamp(action, low, high)
+        key = (action.dtype, action.device)
+        if key not in self._bounds:
+            self._bounds[key] = tuple(torch.as_tensor(b, dtype=action.dtype, device=action.device)
+                                      for b in (self.low, self.high))
+        return torch.clamp(action, *self._bounds[key])
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
