@@ -16,7 +16,10 @@ import os
 import sys
 from pathlib import Path
 
-CHECKPOINT_FILES = ("config.json", "model.safetensors")
+from ..export import MODEL_FILE, SPEC_FILE
+
+# A pretrained_model folder's (config, weights), or an ilsrd-export folder's (spec, graph).
+CHECKPOINT_FILES = ("config.json", "model.safetensors", SPEC_FILE, MODEL_FILE)
 # The processors' state (normalisation stats) decides the actions as much as the weights do.
 PROCESSOR_GLOB = "policy_*processor*"
 DATASET_FILES = ("meta/info.json", "meta/stats.json", "meta/ilsrd_episodes.jsonl")
@@ -44,7 +47,8 @@ def _files_digest(files: list[Path]) -> str:
 
 def checkpoint_digest(path: str | Path) -> str:
     """A short hash of a `pretrained_model` folder's config, weights and processor state (its
-    identity, wherever it is copied); for a file checkpoint (an RL actor), of the file."""
+    identity, wherever it is copied), of an `ilsrd-export` folder's controller.json and graph;
+    for a file checkpoint (an RL actor), of the file."""
     path = Path(path)
     if path.is_file():
         return _files_digest([path])

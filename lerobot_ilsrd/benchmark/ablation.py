@@ -43,6 +43,7 @@ from ..dataset_tools.provenance import checkpoint_digest, dataset_digest, write_
 from ..envs import metrics
 from ..envs.task import EPISODE_STEPS
 from ..lerobot_cli import FINAL_CHECKPOINT, command, lerobot_train, offline_env
+from ..output_dir import create_output_dir
 from ..presets import preset_path
 from ..workflows.dagger import final_checkpoint
 from .protocols import HELDOUT_SEED, make_protocol
@@ -294,7 +295,7 @@ def main(argv=None) -> None:
     import lerobot_ilsrd  # noqa: F401
 
     args = parse_args(argv)
-    out = args.output_dir.resolve()
+    out = create_output_dir(args.output_dir.resolve(), "ilsrd-ablation")
     protocol = make_protocol(args.protocol, initial_states=args.initial_states, runs=args.runs, episodes=args.episodes,
                              seed=args.seed)
     base = PRESETS[args.preset][BASE]

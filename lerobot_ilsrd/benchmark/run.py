@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import parallel
+from ..output_dir import create_output_dir
 from ..envs.task import EPISODE_STEPS
 from ..dataset_tools.provenance import (CorruptFileError, append_jsonl, checkpoint_digest, read_jsonl, settings_digest,
                                        write_atomic)
@@ -261,7 +262,7 @@ def main(argv=None) -> None:
 
     torch.set_num_threads(1)  # batch-1 inference gains nothing from threads and suffers from contention
     args = parse_args(argv)
-    args.output_dir.mkdir(parents=True, exist_ok=True)
+    create_output_dir(args.output_dir, "ilsrd-benchmark")
     try:
         done = load_done(args.output_dir)
     except CorruptFileError as e:

@@ -32,6 +32,7 @@ from ..dataset_tools import seeds
 from ..dataset_tools.provenance import CorruptFileError, checkpoint_digest, write_atomic
 from ..envs import metrics
 from ..envs.task import EPISODE_STEPS
+from ..output_dir import create_output_dir
 from .protocols import HELDOUT_SEED, SENSOR_NOISE_STD, Episode, Protocol, with_safety_filter
 from .report import safety_cells
 from .run import add_controller_arguments, comma_list, evaluate, load_done, resolve_controllers, row_label
@@ -184,7 +185,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     args = parse_args(argv)
     out = args.output_dir
-    out.mkdir(parents=True, exist_ok=True)
+    create_output_dir(out, "ilsrd-sweep")
     try:
         done = load_done(out)
     except CorruptFileError as e:

@@ -1,4 +1,5 @@
-"""The benchmark's controllers by name: each factory builds a `Controller` for an env.
+"""The benchmark's controllers by name: each factory builds a `Controller` for an env; the
+checkpoints they take, by the type they declare and the files loading them reads.
 
 Adding a controller is one entry in `CONTROLLERS`: a factory `(env, checkpoint) -> Controller`
 (checkpoint is None for model-based controllers), its label, and the `checkpoint_type` its
@@ -12,6 +13,10 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
+
+from ..export import MODEL_FILE, SPEC_FILE
+
+PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")  # of a pretrained_model folder
 
 
 @dataclass(frozen=True)
@@ -27,10 +32,15 @@ class ControllerSpec:
 
 def checkpoint_type(path: Path) -> str:
     """What a checkpoint declares itself to be: a LeRobot `pretrained_model` folder's config
-    "type" (e.g. "ilsrd", "vanilla_bc"); for a stable-baselines3 archive (`.zip`) of `rl`, the
-    algorithm in its `ilsrd_meta` ("sac", "d4pg"), or "sac" for any SAC archive without one.
+    "type" (e.g. "ilsrd", "vanilla_bc"); an `ilsrd-export` folder's policy type with "_onnx"
+    ("ilsrd_onnx"); for a stable-baselines3 archive (`.zip`) of `rl`, the algorithm in its
+    `ilsrd_meta` ("sac", "d4pg"), or "sac" for any SAC archive without one.
     Raises ValueError for anything else, e.g. a D4PG `.pt` of the former hand-written trainer."""
     path = Path(path)
+    if path.is_dir() and (path / SPEC_FILE).is_file():
+        from ..export.controller import read_spec
+
+        return f"{read_spec(path)['policy_type']}_onnx"
     if path.is_dir():
         config = path / "config.json"
         if not config.is_file():
@@ -63,6 +73,45 @@ def checkpoint_type(path: Path) -> str:
     raise ValueError(f"{path} is a torch file, not a SAC/D4PG checkpoint (a stable-baselines3 .zip)")
 
 
+def _check_safetensors(path: Path) -> None:
+    from safetensors import SafetensorError, safe_open
+
+    if not path.is_file():
+        raise ValueError(f"{path} does not exist")
+    try:
+        with safe_open(path, framework="np"):
+            pass
+    except (SafetensorError, OSError) as e:
+        raise ValueError(f"{path} is not a readable safetensors file ({e}): truncated or damaged?") from None
+
+
+def check_checkpoint_files(path: Path) -> None:
+    """Raise ValueError naming the file unless a checkpoint folder holds what loading it reads:
+    a `pretrained_model` its model.safetensors, readable, and its processors (normalisation
+    stats, action clip) with their state files; an `ilsrd-export` folder a loadable model.onnx.
+    (A file checkpoint is one archive, read whole by its loader.)"""
+    path = Path(path)
+    if not path.is_dir():
+        return
+    if (path / SPEC_FILE).is_file():
+        from ..export.controller import load_session
+
+        load_session(path / MODEL_FILE)
+        return
+    _check_safetensors(path / "model.safetensors")
+    for name in PROCESSOR_FILES:
+        pipeline = path / name
+        if not pipeline.is_file():
+            raise ValueError(f"{path} has no {name} (the policy's normalisation stats and action clip)")
+        try:
+            steps = json.loads(pipeline.read_text())["steps"]
+            state_files = [step["state_file"] for step in steps if "state_file" in step]
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+            raise ValueError(f"{pipeline} is not a LeRobot processor file (no \"steps\")") from None
+        for state_file in state_files:
+            _check_safetensors(path / state_file)
+
+
 def _mpc(env, checkpoint):
     from ..dataset_tools.mpc import MPCExpert
 
@@ -93,6 +142,12 @@ def _lerobot_policy(env, checkpoint):
     return PolicyController(checkpoint)
 
 
+def _onnx(env, checkpoint):
+    from ..export.controller import OnnxController
+
+    return OnnxController(checkpoint)
+
+
 def _rl(env, checkpoint):
     from ..rl import load_controller
 
@@ -106,6 +161,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "ram": ControllerSpec(_ram, "Ram (aimed at the chief)"),
     "bc": ControllerSpec(_lerobot_policy, "Vanilla BC", "vanilla_bc"),
     "ilsrd": ControllerSpec(_lerobot_policy, "IL-SRD", "ilsrd"),
+    "ilsrd_onnx": ControllerSpec(_onnx, "IL-SRD (ONNX)", "ilsrd_onnx"),
+    "bc_onnx": ControllerSpec(_onnx, "Vanilla BC (ONNX)", "vanilla_bc_onnx"),
     "sac": ControllerSpec(_rl, "SAC", "sac"),
     "d4pg": ControllerSpec(_rl, "D4PG", "d4pg"),
 }
@@ -148,6 +205,10 @@ def parse_checkpoints(items: list[str], controllers: list[str]) -> dict[str, Pat
         if found != CONTROLLERS[name].checkpoint_type:
             raise ValueError(f"--checkpoint {name}={path}: a {found!r} checkpoint, but {name} ({CONTROLLERS[name].label}) "
                              f"needs type {CONTROLLERS[name].checkpoint_type!r}")
+        try:
+            check_checkpoint_files(Path(path))
+        except ValueError as e:
+            raise ValueError(f"--checkpoint {name}: {e}") from None
         checkpoints[name] = Path(path)
     for c in controllers:
         if CONTROLLERS[c].needs_checkpoint and c not in checkpoints:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from ..output_dir import create_output_dir
 from . import algos
 
 
@@ -62,6 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = spec.presets[args.preset]
     if args.total_steps is not None:
         cfg = dataclasses.replace(cfg, total_steps=args.total_steps)
+    create_output_dir(args.output_dir, "ilsrd-train-rl")
     path = algos.train(args.algo, cfg, args.output_dir, seed=args.seed, obs_noise_std=noise,
                        asymmetric=args.asymmetric, resume=args.resume)
     print(f"model: {path}  (lerobot_ilsrd.rl.load_controller)")

@@ -31,10 +31,12 @@ from pathlib import Path
 import numpy as np
 
 from .. import parallel
+from ..controllers.registry import check_checkpoint_files
 from ..dataset_tools import seeds as seed_ranges
 from ..dataset_tools.provenance import checkpoint_digest, settings_digest, write_atomic
 from ..envs.task import EPISODE_STEPS
 from ..lerobot_cli import FINAL_CHECKPOINT, lerobot_train, offline_env
+from ..output_dir import create_output_dir
 
 STATE_FILE = "dagger.json"
 ROUND_SEED_STRIDE = 1000  # round r rolls the policy out from seeds seed + 1000·r + i
@@ -262,10 +264,14 @@ def main(argv=None) -> None:
         p.error(f"--dataset-root {args.dataset_root} is not a LeRobot dataset (no meta/info.json)")
     if not (args.policy_path / "config.json").is_file() or not (args.policy_path / "model.safetensors").is_file():
         p.error(f"--policy-path {args.policy_path} is not a pretrained_model folder (no config.json/model.safetensors)")
+    try:
+        check_checkpoint_files(args.policy_path)
+    except ValueError as e:
+        p.error(f"--policy-path: {e}")
     state, why_not = resume_state(args)
     if state is None:
         p.error(why_not)
-    args.output_dir.mkdir(parents=True, exist_ok=True)
+    create_output_dir(args.output_dir, "ilsrd-dagger")
     try:
         run(args, state)
     except subprocess.CalledProcessError as e:

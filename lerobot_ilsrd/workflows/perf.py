@@ -278,8 +278,149 @@ def bench_safety(episodes: int = 5) -> dict[str, tuple[float, str]]:
     return out
 
 
+# Peak resident memory (VmHWM, KiB) of a process that only runs a controller: getrusage's
+# maxrss would hold the benchmark's own, the process it was started from.
+_RSS_SCRIPT = """import sys
+import numpy as np
+if sys.argv[1] == "onnx":
+    from lerobot_ilsrd.export.controller import OnnxController as Controller
+else:
+    import torch
+    torch.set_num_threads(1)
+    from lerobot_ilsrd.controllers.policy import PolicyController as Controller
+controller = Controller(sys.argv[2])
+controller.reset()
+for o in np.load(sys.argv[3]):
+    controller.act(o)
+print(next(line.split()[1] for line in open("/proc/self/status") if line.startswith("VmHWM:")))
+"""
+
+
+def _mpc_episodes(min_steps: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Closed-loop MPC episodes (seeds 10,000, …) until `min_steps` solves: each episode's
+    observed states (its last, after the final step, dropped), the solve times (s), and the
+    actions applied."""
+    from lerobot_ilsrd.dataset_tools.mpc import MPCExpert
+    from lerobot_ilsrd.envs.rollout import rollout
+
+    env = gym.make(GYM_ID)
+    expert = MPCExpert.from_env(env)
+    episodes, times, actions = [], [], []
+    while len(times) < min_steps:
+        traj = rollout(env, expert, seed=10_000 + len(episodes))
+        episodes.append(traj.observations[:-1])
+        times += expert.solve_times
+        actions.append(traj.actions)
+    return episodes, np.asarray(times), np.concatenate(actions)
+
+
+def _bench_checkpoint(folder: Path, observations: np.ndarray, actions: np.ndarray) -> tuple[Path, str]:
+    """$ILSRD_BENCH_CHECKPOINT if set (an ilsrd pretrained_model), else the `ilsrd_cpu` preset with
+    random weights (the same operations and cost as trained ones) and the normalisation stats
+    of the MPC episodes, saved into `folder` as lerobot-train saves a checkpoint; and its label."""
+    import os
+
+    if os.environ.get("ILSRD_BENCH_CHECKPOINT"):
+        return Path(os.environ["ILSRD_BENCH_CHECKPOINT"]), "checkpoint"
+    import torch
+
+    from lerobot_ilsrd.policies.ilsrd.modeling_ilsrd import ILSRDPolicy
+    from lerobot_ilsrd.policies.ilsrd.processor_ilsrd import make_ilsrd_pre_post_processors
+
+    torch.manual_seed(0)
+    cfg = _policy_config("cpu")
+    stats = {key: {"mean": x.mean(0).astype(np.float32), "std": x.std(0).astype(np.float32)}
+             for key, x in (("observation.state", observations), ("action", actions))}
+    for part in (ILSRDPolicy(cfg, dataset_stats=stats), *make_ilsrd_pre_post_processors(cfg, stats)):
+        part.save_pretrained(folder)
+    return folder, "ilsrd_cpu_random_weights"
+
+
+def _act_times(controller, episodes: list[np.ndarray]) -> tuple[float, np.ndarray, np.ndarray]:
+    """Seconds of a first `controller.act` call (set-up included: the PyTorch trace), then
+    seconds per call over every observation of each episode (reset at its start), and the
+    actions (steps, 6)."""
+    t0 = time.perf_counter()
+    controller.act(episodes[0][0])
+    first, times, actions = time.perf_counter() - t0, [], []
+    for observations in episodes:
+        controller.reset()
+        for o in observations:
+            t0 = time.perf_counter()
+            actions.append(controller.act(o))
+            times.append(time.perf_counter() - t0)
+    return first, np.asarray(times), np.asarray(actions)
+
+
+def _batch_throughput(controller, observations: np.ndarray, batch: int = 25, steps: int = 400) -> float:
+    """Env-steps per second of `controller.act_batch` on `batch` rows, each row walking the
+    observations from its own offset (best of 3 runs of `steps` steps)."""
+    offsets = np.arange(batch) * (len(observations) // batch)
+    best = np.inf
+    for _ in range(3):
+        controller.reset()
+        t0 = time.perf_counter()
+        for t in range(steps):
+            controller.act_batch(observations[(offsets + t) % len(observations)])
+        best = min(best, time.perf_counter() - t0)
+    return batch * steps / best
+
+
+def bench_deploy(min_steps: int = 10_000) -> dict[str, tuple[float, str]]:
+    """Cost per control step at batch 1 on one thread, in this process: the MPC solve, the
+    PyTorch `ilsrd` through `PolicyController.act` (LeRobot's processors and select_action) and
+    its `ilsrd-export` through `OnnxController.act`, each on the observations of the same
+    closed-loop MPC episodes (≥ `min_steps` steps); their ratios and largest action difference;
+    batch-25 throughput; the graph's size and the peak memory of a process running only it."""
+    import tempfile
+
+    import torch
+
+    from lerobot_ilsrd.controllers.policy import PolicyController
+    from lerobot_ilsrd.dataset_tools.provenance import checkpoint_digest
+    from lerobot_ilsrd.export.controller import MODEL_FILE, OnnxController
+    from lerobot_ilsrd.export.graph import export
+
+    torch.set_num_threads(1)
+    episodes, mpc_times, mpc_actions = _mpc_episodes(min_steps)
+    observations = np.concatenate(episodes)
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        checkpoint, label = _bench_checkpoint(tmp / "pretrained_model", observations, mpc_actions)
+        (tmp / "onnx").mkdir()
+        export(checkpoint, tmp / "onnx", checkpoint_digest(checkpoint))
+        pytorch, onnx = PolicyController(checkpoint), OnnxController(tmp / "onnx")
+        out[f"deploy_policy_{label}_params"] = (sum(p.numel() for p in pytorch.policy.parameters()), "params")
+        times = {"mpc_solve": mpc_times}
+        first = {}
+        first["pytorch"], times["pytorch_select_action"], pytorch_actions = _act_times(pytorch, episodes)
+        first["onnx"], times["onnx_step"], onnx_actions = _act_times(onnx, episodes)
+        for name, seconds in first.items():
+            out[f"deploy_{name}_first_call"] = (seconds * 1e3, "ms")
+        out["deploy_steps_timed"] = (len(observations), "steps")
+        for name, t in times.items():
+            for stat, value in (("median", np.median(t)), ("p99", np.percentile(t, 99)), ("max", t.max())):
+                out[f"deploy_{name}_{stat}"] = (value * 1e3, "ms")
+        median = {name: np.median(t) for name, t in times.items()}
+        out["deploy_mpc_over_onnx_median"] = (median["mpc_solve"] / median["onnx_step"], "ratio")
+        out["deploy_pytorch_over_onnx_median"] = (median["pytorch_select_action"] / median["onnx_step"], "ratio")
+        bound = np.maximum(np.abs(onnx.low), np.abs(onnx.high))
+        out["deploy_onnx_max_action_difference"] = (np.max(np.abs(onnx_actions - pytorch_actions) / bound),
+                                                    "of action bound")
+        for name, controller in (("pytorch", pytorch), ("onnx", onnx)):
+            out[f"deploy_{name}_batch25_throughput"] = (_batch_throughput(controller, observations), "steps*envs/s")
+        out["deploy_onnx_model_size"] = ((tmp / "onnx" / MODEL_FILE).stat().st_size / 2**20, "MiB")
+        np.save(tmp / "observations.npy", episodes[0][:1000])
+        for name, folder in (("onnx", tmp / "onnx"), ("pytorch", checkpoint)):
+            proc = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, name, str(folder), str(tmp / "observations.npy")],
+                                  capture_output=True, text=True, check=True)
+            out[f"deploy_{name}_1000_steps_process_peak_rss"] = (int(proc.stdout.split()[-1]) / 2**10, "MiB")
+    return out
+
+
 SECTIONS = {"env": bench_env, "mpc": bench_mpc, "record": bench_record, "policy": bench_policy,
-            "scaling": bench_scaling, "safety": bench_safety}
+            "scaling": bench_scaling, "safety": bench_safety, "deploy": bench_deploy}
 
 
 def main(argv=None) -> None:

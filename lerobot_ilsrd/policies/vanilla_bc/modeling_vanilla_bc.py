@@ -47,12 +47,17 @@ class VanillaBCPolicy(PreTrainedPolicy):
     def reset(self):
         """Nothing to clear: every action is predicted from the current state alone."""
 
+    def dense_chunk(self, state: Tensor) -> Tensor:
+        """Normalised action of the current step as a chunk of one (B, 1, 6) from the normalised
+        state (B, 13): what `ilsrd-export` exports."""
+        return self.mlp(state).unsqueeze(1)
+
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """Normalised action of the current step as a chunk of one, (B, 1, 6)."""
+        """`dense_chunk` of the batch's normalised state, (B, 1, 6)."""
         if self.training:  # eval() walks every module: a fifth of a batched step's cost
             self.eval()
-        return self.mlp(batch[OBS_STATE]).unsqueeze(1)
+        return self.dense_chunk(batch[OBS_STATE])
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
