@@ -296,8 +296,8 @@ print(next(line.split()[1] for line in open("/proc/self/status") if line.startsw
 """
 
 
-def _mpc_episodes(min_steps: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
-    """Closed-loop MPC episodes (seeds 10,000, …) until `min_steps` solves: each episode's
+def _mpc_episodes(min_steps: int, min_episodes: int = 10) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Closed-loop MPC episodes (seeds 10,000, …) until `min_steps` solves and `min_episodes` episodes: each episode's
     observed states (its last, after the final step, dropped), the solve times (s), and the
     actions applied."""
     from lerobot_ilsrd.dataset_tools.mpc import MPCExpert
@@ -306,7 +306,7 @@ def _mpc_episodes(min_steps: int) -> tuple[list[np.ndarray], np.ndarray, np.ndar
     env = gym.make(GYM_ID)
     expert = MPCExpert.from_env(env)
     episodes, times, actions = [], [], []
-    while len(times) < min_steps:
+    while len(times) < min_steps or len(episodes) < min_episodes:
         traj = rollout(env, expert, seed=10_000 + len(episodes))
         episodes.append(traj.observations[:-1])
         times += expert.solve_times
