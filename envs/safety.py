@@ -27,7 +27,7 @@ already inside the inflated sphere — the backup takes over: the largest purely
 push the box allows. Every edit and every backup step is counted, never silent.
 
 The port lies 0.44 m outside the 1 m keep-out sphere, so the safe set contains the port: the
-keep-out barrier allows a 0.26 m/s radial approach there with the defaults and no noise, and
+keep-out barrier allows a 0.28 m/s radial approach there with the defaults and no noise, and
 h₂ ≥ 0 holds at the port for any speed up to v₀. With very noisy sensors (σ_p ≳ 0.13 m at
 k = 3) the inflated sphere swallows the port: the filter then keeps the deputy off the chief
 and docking is impossible, as it is anyway when the position error exceeds the 5 cm tolerance.
@@ -82,8 +82,7 @@ class ThrustSafetyFilter:
     """The ``asif`` filter for one deputy; `filter(measured_state, action)` → the safe action.
 
     ``interventions`` counts the steps whose thrust was edited (backup steps included),
-    ``backups`` those where the backup took over, ``relaxed`` those where the approach-speed row
-    had to give way to the keep-out row; ``last_event`` is "pass", "edit" or "backup".
+    ``backups`` those where the backup took over; ``last_event`` is "pass", "edit" or "backup".
     """
 
     def __init__(self, n: float, keep_out_radius: float, target_position, max_thrust, limits: SafetyLimits,
@@ -106,7 +105,7 @@ class ThrustSafetyFilter:
         self.reset()
 
     def reset(self) -> None:
-        self.interventions = self.backups = self.relaxed = 0
+        self.interventions = self.backups = 0
         self.last_event = "pass"
 
     def constraint_rows(self, measured_state: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -157,7 +156,6 @@ class ThrustSafetyFilter:
             safe, _, flag, _ = self._solve(self._H, -action[:3], np.array([a1, a2]), np.r_[self.u_max, b1, b2],
                                            self._lower, self._sense)
             solved = flag in (_SOLVED, _SOFT_RELAXED)
-            self.relaxed += flag == _SOFT_RELAXED
         else:
             solved = False
         self.interventions += 1
