@@ -30,10 +30,12 @@ and CasADi SX/MX scalars (the MPC model). States and actions are sequences of co
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Sequence
 
 import numpy as np
+
+from . import checks
 
 MU_EARTH = 3.986004418e14
 """Earth's gravitational parameter μ (m³/s²)."""
@@ -93,6 +95,57 @@ class PlantParams:
             m = tuple(m.tolist())
         as_tuples = lambda M: tuple(map(tuple, M.tolist()))  # noqa: E731
         return cls(float(n), as_tuples(J), as_tuples(np.linalg.inv(J)), tuple(g.tolist()), m)
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """How a true plant differs from the nominal model: the one statement of a perturbed plant,
+    used for the env's truth and a privileged controller's model (`params`). Validated and
+    stored canonically (per-axis tuples); the defaults are the nominal plant.
+
+    mass_factor: true / nominal mass (> 0): the realised thrust acceleration is ∝ 1 / it.
+    inertia_factor: true / nominal principal moments (> 0, a scalar or 3, body axes).
+    thrust_gain: realised / commanded thrust per LVLH axis (> 0, a scalar or 3).
+    thrust_misalignment_deg: thruster misalignment angle (deg, in [−180, 180]) about
+      thrust_misalignment_axis (3, body frame, any non-zero length).
+    """
+
+    mass_factor: float = 1.0
+    inertia_factor: float | tuple[float, float, float] = 1.0
+    thrust_gain: float | tuple[float, float, float] = 1.0
+    thrust_misalignment_deg: float = 0.0
+    thrust_misalignment_axis: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    def __post_init__(self):
+        def put(name, value):
+            object.__setattr__(self, name, value)
+
+        for name in ("inertia_factor", "thrust_gain"):  # a zero or reversed gain is a broken thruster
+            put(name, tuple(checks.numbers(name, getattr(self, name), 3, minimum=0, strict=True,
+                                           broadcast=True).tolist()))
+        put("mass_factor", checks.positive("mass_factor", self.mass_factor))
+        put("thrust_misalignment_deg", checks.number("thrust_misalignment_deg", self.thrust_misalignment_deg,
+                                                     minimum=-180, maximum=180))
+        axis = checks.numbers("thrust_misalignment_axis", self.thrust_misalignment_axis, 3)
+        if not np.linalg.norm(axis) > 0:
+            raise ValueError(f"thrust_misalignment_axis must not be zero, got {list(self.thrust_misalignment_axis)}")
+        put("thrust_misalignment_axis", tuple(axis.tolist()))
+
+    def params(self, nominal: PlantParams) -> PlantParams:
+        """The perturbed plant: J → S J S with S = diag(√inertia_factor) (the principal moments
+        scaled, J kept SPD), per-axis gain thrust_gain / mass_factor, and the misalignment as the
+        body-fixed unit quaternion (cos θ/2, sin θ/2 · axis / |axis|) (None at θ = 0)."""
+        scale = np.sqrt(self.inertia_factor)
+        inertia = np.asarray(nominal.inertia) * np.outer(scale, scale)
+        gain = np.asarray(self.thrust_gain) / self.mass_factor
+        angle = math.radians(self.thrust_misalignment_deg)
+        axis = np.asarray(self.thrust_misalignment_axis)
+        misalignment = None if angle == 0 else np.r_[math.cos(angle / 2), math.sin(angle / 2) * axis / np.linalg.norm(axis)]
+        return PlantParams.create(nominal.n, inertia, gain, misalignment)
+
+    def as_dict(self) -> dict:
+        """The fields as JSON values (lists for the per-axis ones)."""
+        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in fields(self)}
 
 
 # --------------------------------------------------------------------------- quaternion algebra

@@ -18,6 +18,10 @@ from . import dynamics as dyn
 
 GYM_ID = "SpacecraftDocking-v0"
 EPISODE_STEPS = 2500  # 250 s at dt = 0.1 s: the paper's episodes
+# A relative-navigation grade sensor's noise std per state component: 1 cm, 1 mm/s, 5e-4 per
+# quaternion component (≈ 0.06°), 5e-4 rad/s (the paper gives no level); the unit of the
+# benchmark's disturbed protocol, its noise sweep and the env's randomised `noise_scale`.
+SENSOR_NOISE_STD = (0.01,) * 3 + (0.001,) * 3 + (5e-4,) * 4 + (5e-4,) * 3
 
 
 @dataclass(frozen=True)

@@ -20,12 +20,11 @@ from dataclasses import dataclass, field, replace
 import gymnasium as gym
 
 from ..dataset_tools import seeds
-from ..envs.task import GYM_ID
+from ..envs.task import GYM_ID, SENSOR_NOISE_STD
 
 PAPER_SEEDS = (20251, 20252, 20253, 20254, 20255)
 HELDOUT_SEED = seeds.first("test")  # reported numbers; choices use the validation range
 PROTOCOLS = ("paper", "heldout", "disturbed", "mismatch")
-SENSOR_NOISE_STD = (0.01,) * 3 + (0.001,) * 3 + (5e-4,) * 4 + (5e-4,) * 3
 
 
 @dataclass(frozen=True)
