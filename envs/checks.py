@@ -90,3 +90,20 @@ def unit_quaternion(name: str, value) -> np.ndarray:
     if abs(np.linalg.norm(q) - 1) > 1e-6:
         raise ValueError(f"{name} must be a unit quaternion (scalar first), got {value!r}")
     return q
+
+
+def interval(name: str, value, *, minimum: float | None = None, maximum: float | None = None,
+             strict: bool = False) -> tuple[float, float]:
+    """A range (low, high) of two finite numbers with low <= high, both in [minimum, maximum]
+    ((minimum, maximum] if `strict`)."""
+    try:
+        low, high = (number(name, v, minimum=minimum, maximum=maximum, strict=strict) for v in value)
+        ok = low <= high and not isinstance(value, (str, dict))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        bounds = [f"{'>' if strict else '>='} {minimum:g}"] if minimum is not None else []
+        bounds += [f"<= {maximum:g}"] if maximum is not None else []
+        raise ValueError(f"{name} must be a range (low, high) of finite numbers with low <= high"
+                         f"{', each ' + ' and '.join(bounds) if bounds else ''}, got {value!r}")
+    return low, high

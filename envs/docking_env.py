@@ -11,6 +11,7 @@ from gymnasium import spaces
 
 from . import checks
 from . import dynamics as dyn
+from . import randomization
 from .orbits import sample_translation
 from .safety import make_filter
 from .task import GYM_ID, TASK, TaskDefinition
@@ -58,6 +59,15 @@ class SpacecraftDockingEnv(gym.Env):
     converted ECI → LVLH (paper eq. 1-2); attitude uniform on SO(3); ω uniform in [0, 1)³ rad/s.
     ``reset(options={"initial_state": s})`` starts from a given 13-vector instead.
 
+    | Per episode | Drawn at reset (from ``np_random``, after the start state) | ``info["plant"]`` |
+    |-------------|-------------------------------------------------------------|-------------------|
+    | true plant: mass, inertia, thrust gain, misalignment | with ``randomize``: uniform in its ranges (`randomization`); else the fixed kwargs | the `dynamics.Mismatch` fields |
+    | sensor noise std (13, the observation's units) | with ``randomize["noise_scale"]``: s · `task.SENSOR_NOISE_STD` | ``obs_noise_std`` |
+
+    ``info["plant"]`` (also `plant`) is given at every reset; ``reset(options={"plant": p})``
+    flies the plant and sensor p (that dict, or some of its keys) instead of drawing one.
+    Without ``randomize`` nothing more is drawn: a seed's episode is what it was before.
+
     ## Episode End
     | Condition | Result |
     |-----------|--------|
@@ -66,6 +76,8 @@ class SpacecraftDockingEnv(gym.Env):
     | approach faster than the safe-speed limit, with ``terminate_on_unsafe_speed`` | terminated, ``crashed`` |
     | docked, with ``terminate_on_dock`` | terminated, status ``docked`` |
     | 2,500 steps (``max_episode_steps`` of the registration) | truncated |
+
+    An episode flies one plant and sensor (drawn or fixed at reset, ``info["plant"]``) to its end.
 
     Docked means within 0.05 m, 0.01 m/s, 0.01 rad and 0.01 rad/s of the target
     (r̂ = (0.5, 1.26, 0.5) m, v̂ = 0, q̂ = (1, 0, 0, 0), ω̂ = 0); ``info["is_success"]`` is true
@@ -91,12 +103,19 @@ class SpacecraftDockingEnv(gym.Env):
     ## Disturbances
     ``obs_noise_std``: std of Gaussian sensor noise, a scalar or 13 numbers (default 0).
     Plant mismatch: the truth's ``mass_factor``, ``inertia_factor`` (scalar or 3, scales the
-    principal moments), ``thrust_gain`` (3) and ``thrust_misalignment_deg`` differ from the
-    nominal model that controllers are told about (``nominal_params``). A thrust acceleration a
+    principal moments), ``thrust_gain`` (scalar or 3) and ``thrust_misalignment_deg`` differ from
+    the nominal model that controllers are told about (``nominal_params``). A thrust acceleration a
     commanded for the nominal mass m yields ``thrust_gain · a / mass_factor`` on the true plant,
     turned by ``thrust_misalignment_deg`` about the body axis ``thrust_misalignment_axis``
     (default (1, 1, 1)/√3, which couples every axis): a thruster-alignment error, fixed in the
-    body, so its effect in LVLH changes with the attitude (`dynamics.realised_thrust`).
+    body, so its effect in LVLH changes with the attitude (`dynamics.realised_thrust`). The truth
+    is ``true_params`` (`dynamics.Mismatch.params`, the one statement of a perturbed plant).
+    ``randomize``: these disturbances drawn anew every episode, {key: (low, high)} or a preset
+    name ("mild", "wide"); keys ``mass_factor``, ``inertia_factor`` (per body axis),
+    ``thrust_gain`` (per LVLH axis), ``thrust_misalignment_deg`` (range in [0, 180], with an axis
+    uniform on the sphere) and ``noise_scale`` (sensor σ = s · `task.SENSOR_NOISE_STD`): see
+    `randomization`. A randomised quantity's fixed kwarg must stay at its default. The safety
+    filter's noise margins assume the largest σ the ranges allow.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -138,6 +157,7 @@ class SpacecraftDockingEnv(gym.Env):
         thrust_gain: float | list[float] = 1.0,
         thrust_misalignment_deg: float = 0.0,
         thrust_misalignment_axis: tuple[float, float, float] = (1.0, 1.0, 1.0),
+        randomize: dict | str | None = None,
         safety_filter: str = "none",
         safety_limits: dict | None = None,
         render_size: int = 384,
@@ -153,23 +173,13 @@ class SpacecraftDockingEnv(gym.Env):
         self.max_thrust, self.max_torque = np.array(task.max_thrust), np.array(task.max_torque)
         self.mass = task.mass
         J = dyn.box_inertia(task.mass, task.box_size) if inertia is None else np.asarray(inertia, dtype=float)
-        n = dyn.mean_motion(task.orbit_radius)
-        self.nominal_params = dyn.PlantParams.create(n, J)
-        inertia_scale = np.sqrt(checks.numbers("inertia_factor", inertia_factor, 3, minimum=0, strict=True,
-                                               broadcast=True))
-        true_J = J * np.outer(inertia_scale, inertia_scale)  # scales principal moments, keeps J SPD
-        # A zero or reversed gain is a broken thruster, not a disturbance a controller can be asked to reject.
-        gain = checks.numbers("thrust_gain", thrust_gain, 3, minimum=0, strict=True, broadcast=True) \
-            / checks.positive("mass_factor", mass_factor)
-        angle = math.radians(checks.number("thrust_misalignment_deg", thrust_misalignment_deg, minimum=-180,
-                                           maximum=180))
-        axis = checks.numbers("thrust_misalignment_axis", thrust_misalignment_axis, 3)
-        if not np.linalg.norm(axis) > 0:
-            raise ValueError(f"thrust_misalignment_axis must not be zero, got {list(thrust_misalignment_axis)}")
-        misalignment = None if angle == 0 else \
-            np.r_[math.cos(angle / 2), math.sin(angle / 2) * axis / np.linalg.norm(axis)]
-        self.true_params = dyn.PlantParams.create(n, true_J, gain, misalignment)
-        self._plant = dyn.Plant(self.true_params, self.dt)
+        self.nominal_params = dyn.PlantParams.create(dyn.mean_motion(task.orbit_radius), J)
+        self._fixed_plant = (dyn.Mismatch(mass_factor, inertia_factor, thrust_gain, thrust_misalignment_deg,
+                                          thrust_misalignment_axis),
+                             checks.numbers("obs_noise_std", obs_noise_std, dyn.STATE_DIM, minimum=0, broadcast=True))
+        self.randomize = randomization.ranges(randomize)
+        randomization.check_fixed(self.randomize, *self._fixed_plant)
+        self._use_plant(*self._fixed_plant)
 
         self.orbit_radius = task.orbit_radius
         self.inclination = math.radians(task.inclination_deg)
@@ -184,10 +194,9 @@ class SpacecraftDockingEnv(gym.Env):
         self.terminate_on_unsafe_speed = checks.boolean("terminate_on_unsafe_speed", terminate_on_unsafe_speed)
         self.terminate_on_dock = checks.boolean("terminate_on_dock", terminate_on_dock)
         self.success_at_end = checks.boolean("success_at_end", success_at_end)
-        self.obs_noise_std = checks.numbers("obs_noise_std", obs_noise_std, dyn.STATE_DIM, minimum=0, broadcast=True)
-        self._noisy = bool(np.any(self.obs_noise_std > 0))
-        self._filter = make_filter(safety_filter, n, task.keep_out_radius, task.target_position, task.max_thrust,
-                                   safety_limits, self.obs_noise_std)
+        self._filter = make_filter(safety_filter, self.nominal_params.n, task.keep_out_radius, task.target_position,
+                                   task.max_thrust, safety_limits,
+                                   randomization.largest_noise(self.randomize, self._fixed_plant[1]))
 
         limits = np.concatenate([self.max_thrust, self.max_torque])
         self.action_low, self.action_high = -limits, limits
@@ -211,6 +220,12 @@ class SpacecraftDockingEnv(gym.Env):
             state = self.validate_state(options["initial_state"])
         else:
             state = self.sample_initial_state(self.np_random)
+        if options.get("plant") is not None:
+            self._use_plant(*self._read_plant(options["plant"]))
+        elif self.randomize:
+            self._use_plant(*randomization.draw(self.np_random, self.randomize, *self._fixed_plant))
+        elif self._mismatch is not self._fixed_plant[0]:  # after an episode on a plant of its own
+            self._use_plant(*self._fixed_plant)
         self._state = state
         self._steps = 0
         self._clipped_steps = 0
@@ -222,6 +237,7 @@ class SpacecraftDockingEnv(gym.Env):
             self._filter.reset()
         self._evaluate(state)
         info = self._info("docked" if self._docked else "running")
+        info["plant"] = self.plant
         return self._observe(state), info
 
     def step(self, action):
@@ -257,6 +273,36 @@ class SpacecraftDockingEnv(gym.Env):
     def state(self) -> np.ndarray:
         """The true (noise-free) float64 state."""
         return self._state.copy()
+
+    @property
+    def plant(self) -> dict:
+        """This episode's true plant and sensor, as JSON values (what ``info["plant"]`` holds at reset
+        and ``reset(options={"plant": ...})`` takes): the `dynamics.Mismatch` fields and
+        ``obs_noise_std`` (13 stds, the observation's units)."""
+        return {**self._mismatch.as_dict(), "obs_noise_std": self.obs_noise_std.tolist()}
+
+    def plant_params(self, plant: dict) -> dyn.PlantParams:
+        """The dynamics of a plant description (`plant`'s keys; those left out keep the fixed kwargs'
+        values): a privileged controller's model."""
+        return self._read_plant(plant)[0].params(self.nominal_params)
+
+    def _read_plant(self, plant: dict) -> tuple[dyn.Mismatch, np.ndarray]:
+        fixed, noise = self._fixed_plant
+        if not isinstance(plant, dict):
+            raise ValueError(f"plant must be a dict like info['plant'], got {plant!r}")
+        keys = [checks.choice("plant key", k, (*fixed.as_dict(), "obs_noise_std")) for k in plant]
+        if "obs_noise_std" in keys:
+            noise = checks.numbers("plant['obs_noise_std']", plant["obs_noise_std"], dyn.STATE_DIM, minimum=0,
+                                   broadcast=True)
+        return dyn.Mismatch(**{**fixed.as_dict(), **{k: plant[k] for k in keys if k != "obs_noise_std"}}), noise
+
+    def _use_plant(self, mismatch: dyn.Mismatch, obs_noise_std: np.ndarray) -> None:
+        """Fly the true plant `mismatch` makes of the nominal one, seen through `obs_noise_std`."""
+        self._mismatch = mismatch
+        self.true_params = mismatch.params(self.nominal_params)
+        self._plant = dyn.Plant(self.true_params, self.dt)
+        self.obs_noise_std = obs_noise_std
+        self._noisy = bool(np.any(obs_noise_std > 0))
 
     def validate_state(self, s) -> np.ndarray:
         """A 13-vector as float64, or ValueError naming the bad field."""

@@ -30,6 +30,10 @@ class SpacecraftDockingEnvConfig(EnvConfig):
     obs_noise_std: float = 0.0
     mass_factor: float = 1.0
     inertia_factor: float = 1.0
+    # Per-episode plant and sensor randomisation (the env's `randomize`, see `randomization`): a
+    # preset name, `--env.randomize=wide`, or ranges, `--env.randomize='{mass_factor: [0.8, 1.2],
+    # thrust_gain: [0.7, 1.0], thrust_misalignment_deg: [0, 10], noise_scale: [0, 3]}'`.
+    randomize: dict | str | None = None
     terminate_on_dock: bool = False
     # lerobot-eval counts an episode a success if `is_success` was true at any step; true here
     # makes it the final state's (see the env's `success_at_end`).
@@ -75,6 +79,7 @@ class SpacecraftDockingEnvConfig(EnvConfig):
             "obs_noise_std": self.obs_noise_std,
             "mass_factor": self.mass_factor,
             "inertia_factor": self.inertia_factor,
+            "randomize": self.randomize,
             "terminate_on_dock": self.terminate_on_dock,
             "success_at_end": self.success_at_end,
             "safety_filter": self.safety_filter,
