@@ -48,6 +48,12 @@ raises: that subsystem applies its previous plan at the elapsed time (with no pl
 it has run out: zero thrust / the rate-damping torque τ = −Jω·1 s⁻¹) and `solver_failures`
 is incremented.
 
+The model is the plant it is built from: the env's nominal one (`MPCExpert.from_env(env)`),
+or a privileged expert's true plant (`from_env(env, plant=info["plant"])`; `PrivilegedMPC`
+takes each episode's own). A privileged model's thrust gain and misalignment enter the
+translation QP as a change of variables (`_TranslationQP.set_thrust_map`), its inertia the
+attitude SQP as an input of the residual function; the nominal expert is unchanged by either.
+
 Measured on the 2-core development CPU, 20 seeds of the env's start distribution: all 20
 dock (steps 1003 / 1174 / 1462, min / median / max, of 2,500) and stay docked; `act` takes
 1.1 ms median, 1.9 ms p95 (`solve_times`).
@@ -257,11 +263,19 @@ def _grid(dt: float, interval_substeps: int, horizon: int, control_horizon: int)
 
 
 class _TranslationQP:
-    """Condensed CW QP: decision z = [f_0 … f_{N_c−1} (N/kg), slack σ ≥ 0]."""
+    """Condensed CW QP: decision z = [f_0 … f_{N_c−1} (N/kg), slack σ ≥ 0].
+
+    Built on `params`' translation with the thrust as realised (u = f); `set_thrust_map(M)` turns
+    the decisions into commands that realise u = M f (a privileged model's thrust gain and
+    misalignment) by the change of variables U = T F, T = blockdiag(M, …, M), of the condensed
+    matrices: H → TᵀHT (the R weight stays on the commands), gradient and rows → Tᵀ·. The
+    terminal weight P stays the realised-thrust model's.
+    """
 
     def __init__(self, params, dt, low, high, target, Q, R, P, cfg: MPCConfig, keep_out_radius):
         x = ca.SX.sym("x", 13)
         u = ca.SX.sym("u", 6)
+        params = dynamics.PlantParams.create(params.n, params.inertia)  # thrust as realised
         nxt = ca.vertcat(*dynamics.rk4_step(ca.vertsplit(x), ca.vertsplit(u), params, dt))[:6]
         if ca.depends_on(nxt, ca.vertcat(x[6:], u[3:])):
             raise ValueError("translation depends on attitude or torque: the split MPC does not apply")
@@ -306,14 +320,12 @@ class _TranslationQP:
         nU = 3 * Nc
         # Rows: N keep-out rows aₖᵀrₖ + σ ≥ ρ, then 3N speed rows |vₖ| ≤ bₖ (per axis).
         self.qp = _QP("translation_qp", cfg.trans_solver, nU + 1, 4 * N, cfg.trans_solver_options)
-        H = self.qp.H
-        H[:nU, :nU] = 2.0 * (np.einsum("kaj,kjb->ab", GW, Gam) + Rbar)
-        H[:] = 0.5 * (H + H.T)
-        H[nU, nU] = 2.0 * cfg.slack_weight
+        self.H_state, self.Rbar = np.einsum("kaj,kjb->ab", GW, Gam), Rbar  # over the realised thrusts U
+        self.qp.H[nU, nU] = 2.0 * cfg.slack_weight
         self.G = 2.0 * np.einsum("kaj,kjb->ab", GW, Phi)  # gradient over U: G x0 + g0
         self.g0 = 2.0 * np.einsum("kaj,kj->a", GW, d - xref)
         self.qp.g[nU] = cfg.slack_weight
-        self.qp.At[:nU, N:] = Gam[:, 3:6, :].reshape(3 * N, nU).T
+        self.speed_rows = Gam[:, 3:6, :].reshape(3 * N, nU).T
         self.qp.At[nU, :N] = 1.0
         self.qp.uba[:N] = np.inf
         self.qp.lbz[:] = np.append(np.tile(low, Nc), 0.0)
@@ -321,15 +333,41 @@ class _TranslationQP:
         # Speed bound per node and axis: the cap, or what braking at half thrust reaches from
         # the current speed if that is higher (so the rows are always feasible).
         self.vmax = float(cfg.max_speed)
-        self.brake = 0.5 * np.minimum(-low, high)[None, :] * np.cumsum(h)[:, None]  # (N, 3)
+        self.half_brake = 0.5 * np.minimum(-low, high)[None, :] * np.cumsum(h)[:, None]  # (N, 3), u = f
         self.rho = float(keep_out_radius) + float(cfg.keep_out_margin)
         self.stale_distance = 0.5  # m; a plan whose first node is this far off is not reused
         if not 0 <= self.rho < np.linalg.norm(target):
             raise ValueError(f"keep_out_radius + keep_out_margin ({self.rho!r} m) must be in [0, |target|)")
         self.Phi, self.d, self.N, self.nU = Phi, d, N, nU
         self.Gpos = np.ascontiguousarray(Gam[:, :3, :])  # (N, 3, 3N_c) position sensitivities
+        self.first = Phi[0], Gam[0][:, :3], d[0]  # the first node: one env step, x₁ = Φ₀x₀ + B₀u₀ + d₀
         self.plan = _Plan(h, block, Nc)
         self.nodes: np.ndarray | None = None  # planned positions (N, 3), keep-out linearisation
+        self._map_thrust(None)
+
+    def set_thrust_map(self, M: np.ndarray | None) -> None:
+        """Decisions are commands realising u = M f (3×3, LVLH) on every interval; None: u = f."""
+        if not (M is None and self.M is None or M is not None and self.M is not None and np.array_equal(M, self.M)):
+            self._map_thrust(M)
+
+    def _map_thrust(self, M: np.ndarray | None) -> None:
+        self.M, nU, H = M, self.nU, self.qp.H
+        state = self.H_state if M is None else self._to_commands(self._to_commands(self.H_state).T)
+        H[:nU, :nU] = 2.0 * (state + self.Rbar)
+        H[:] = 0.5 * (H + H.T)
+        self.qp.At[:nU, self.N:] = self._to_commands(self.speed_rows)
+        # braking at half the command box realises at least the smallest singular value of M of it
+        self.brake = self.half_brake if M is None else self.half_brake * np.linalg.svd(M, compute_uv=False).min()
+
+    def _to_commands(self, X: np.ndarray) -> np.ndarray:
+        """TᵀX: rows over the realised thrusts U (first axis, 3N_c) as rows over the commands F."""
+        if self.M is None:
+            return X
+        return np.einsum("ab,jam->jbm", self.M, X.reshape(self.nU // 3, 3, -1)).reshape(X.shape)
+
+    def realised(self, F: np.ndarray) -> np.ndarray:
+        """U = T F: the thrusts commands F (3N_c, or 3) realise."""
+        return F if self.M is None else (F.reshape(-1, 3) @ self.M.T).reshape(F.shape)
 
     def reset(self):
         self.plan.controls, self.plan.age, self.nodes = None, 0.0, None
@@ -344,15 +382,15 @@ class _TranslationQP:
         norms = np.linalg.norm(ref, axis=1, keepdims=True)
         fallback = x0[:3] / max(np.linalg.norm(x0[:3]), 1e-9)
         a = np.where(norms > 1e-6, ref / np.maximum(norms, 1e-12), fallback)
-        qp.g[:nU] = self.G @ x0 + self.g0
-        qp.At[:nU, :N] = np.einsum("ki,kia->ak", a, self.Gpos)
+        qp.g[:nU] = self._to_commands(self.G @ x0 + self.g0)
+        qp.At[:nU, :N] = self._to_commands(np.einsum("ki,kia->ak", a, self.Gpos))
         qp.lba[:N] = self.rho - np.einsum("ki,ki->k", a, free[:, :3])
         bound = np.maximum(self.vmax, np.abs(x0[3:6])[None, :] - self.brake).reshape(-1)
         vfree = free[:, 3:6].reshape(-1)
         qp.lba[N:] = -bound - vfree
         qp.uba[N:] = bound - vfree
         U = _finite(qp.solve()[:nU], "translation plan")
-        self.nodes = free[:, :3] + self.Gpos @ U
+        self.nodes = free[:, :3] + self.Gpos @ self.realised(U)
         self.plan.controls, self.plan.age = U.reshape(-1, 3).copy(), 0.0
         return self.plan.controls[0]
 
@@ -387,10 +425,20 @@ def compiled(f: ca.Function) -> ca.Function:
     return ca.external(f.name(), str(lib))
 
 
-class _AttitudeSQP:
-    """Single-shooting Gauss-Newton SQP over the body torques τ_0 … τ_{N_c−1} (N·m)."""
+def _matrix3(v: ca.SX) -> tuple:
+    """A 3×3 matrix (column-major 9-vector of symbols) as the rows `dynamics` takes."""
+    M = ca.reshape(v, 3, 3)
+    return tuple(tuple(M[i, j] for j in range(3)) for i in range(3))
 
-    def __init__(self, params, dt, low, high, target_q, Q, R, P, cfg: MPCConfig):
+
+class _AttitudeSQP:
+    """Single-shooting Gauss-Newton SQP over the body torques τ_0 … τ_{N_c−1} (N·m).
+
+    With `plant_input` the inertia (J, J⁻¹) and the terminal weight's root √P are inputs of the
+    residual function, not constants: `set_inertia` swaps plants without rebuilding it (one
+    function, compiled once, for every plant a privileged expert flies)."""
+
+    def __init__(self, params, dt, low, high, target_q, Q, R, P, cfg: MPCConfig, plant_input: bool = False):
         s = ca.SX.sym("s", 13)
         u = ca.SX.sym("u", 6)
         nxt = ca.vertcat(*dynamics.rk4_step(ca.vertsplit(s), ca.vertsplit(u), params, dt))[6:]
@@ -405,28 +453,33 @@ class _AttitudeSQP:
         if substeps < 1:
             raise ValueError(f"att_rk4_substeps must be >= 1, got {cfg.att_rk4_substeps!r}")
 
+        # J (9), J⁻¹ (9) and √P (36), column-major; the inertia alone also feeds the terminal weight
+        plant = ca.SX.sym("plant", 54) if plant_input else None
+        inertia_in = [] if plant is None else [plant[:18]]
+        model = params if plant is None else \
+            dynamics.PlantParams(params.n, _matrix3(plant[:9]), _matrix3(plant[9:18]), (1.0, 1.0, 1.0))
+
         def step(x7, tau, hstep):
             s13 = [0.0] * 6 + ca.vertsplit(x7)  # translation is irrelevant (checked above)
-            out = dynamics.rk4_step(s13, [0.0] * 3 + ca.vertsplit(tau), params, hstep)
+            out = dynamics.rk4_step(s13, [0.0] * 3 + ca.vertsplit(tau), model, hstep)
             return ca.vertcat(*out[6:])
 
         def error(x7):
             qe = dynamics.quat_mul(qt_inv, ca.vertsplit(x7[:4]))
             return ca.vertcat(*qe[1:], x7[4:])
 
-        if P is None:  # Riccati on the linearisation at the target, in error coordinates
-            xs, us = ca.SX.sym("xs", 7), ca.SX.sym("us", 3)
+        xs, us = ca.SX.sym("xs", 7), ca.SX.sym("us", 3)
+        self._P, self._lin, self._target, self._QR = P, None, np.r_[target_q, 0.0, 0.0, 0.0], (float(h[-1]), Q, R)
+        if P is None:  # Riccati on the linearisation at the target, in error coordinates (`_terminal_weight`)
             xn = xs
             for _ in range(substeps):
                 xn = step(xn, us, h[-1] / substeps)
-            lin = ca.Function("lin", [xs, us], [ca.jacobian(error(xn), xs), ca.jacobian(error(xn), us),
-                                                ca.jacobian(error(xs), xs)])
-            Jx, Ju, E = (np.array(v) for v in lin(np.r_[target_q, 0.0, 0.0, 0.0], np.zeros(3)))
-            # pinv(E) maps an error perturbation to the state perturbation tangent to |q| = 1.
-            hc = float(h[-1])
-            P = _riccati(Jx @ np.linalg.pinv(E), Ju, hc * Q, hc * R)
+            self._lin = ca.Function("lin", [xs, us, *inertia_in], [ca.jacobian(error(xn), xs),
+                                                                   ca.jacobian(error(xn), us), ca.jacobian(error(xs), xs)])
+        self.first_step = ca.Function("att_step", [xs, us, *inertia_in], [step(xs, us, h[0])])  # the first interval
 
-        LQ, LR, LP = _sqrtm(Q), _sqrtm(R), _sqrtm(P)
+        LQ, LR = _sqrtm(Q), _sqrtm(R)
+        LP = _sqrtm(self._terminal_weight()) if plant is None else ca.reshape(plant[18:], 6, 6)
         x0 = ca.SX.sym("x0", 7)
         U = ca.SX.sym("U", 3 * Nc)
         res, xk = [], x0
@@ -446,7 +499,8 @@ class _AttitudeSQP:
             raise ValueError(f"sqp_iterations and cold_start_iterations must be >= 1, got "
                              f"{cfg.sqp_iterations!r} and {cfg.cold_start_iterations!r}")
         # Residuals and their Jacobian (stored transposed: column-major), via zero-copy buffers.
-        residual = ca.Function("att_residual", [U, x0], [r, ca.densify(ca.jacobian(r, U))])
+        residual = ca.Function("att_residual", [U, x0, *([] if plant is None else [plant])],
+                               [r, ca.densify(ca.jacobian(r, U))])
         self.residual = compiled(residual) if cfg.compile_residual else residual
         self._U, self._x0 = np.zeros(self.nU), np.zeros(7)
         self._r, self._Jt = np.zeros(n_r), np.zeros((self.nU, n_r))
@@ -455,10 +509,34 @@ class _AttitudeSQP:
         self._buf.set_arg(1, memoryview(self._x0))
         self._buf.set_res(0, memoryview(self._r))
         self._buf.set_res(1, memoryview(self._Jt))
+        self.plant = None if plant is None else np.zeros(plant.numel())  # the plant input's values
+        if plant is not None:
+            self._buf.set_arg(2, memoryview(self.plant))
+            self.set_inertia(params)
         self.qp = _QP("attitude_qp", cfg.att_solver, self.nU, 0, cfg.att_solver_options)
         self.low, self.high = np.tile(low, Nc), np.tile(high, Nc)
         self.reg = 1e-9 * np.eye(self.nU)
         self.plan = _Plan(h, block, Nc)
+
+    def _terminal_weight(self, *inertia) -> np.ndarray:
+        """P: the configured one, or the discrete LQR cost-to-go of the model (with `inertia`, the
+        plant input's first 18 values, if it takes one) linearised at the target."""
+        if self._lin is None:
+            return self._P
+        Jx, Ju, E = (np.array(v) for v in self._lin(self._target, np.zeros(3), *inertia))
+        # pinv(E) maps an error perturbation to the state perturbation tangent to |q| = 1.
+        hc, Q, R = self._QR
+        return _riccati(Jx @ np.linalg.pinv(E), Ju, hc * Q, hc * R)
+
+    def set_inertia(self, params: dynamics.PlantParams) -> None:
+        """Plan with `params`' inertia (a `plant_input` SQP only)."""
+        inertia = np.concatenate([np.asarray(params.inertia).ravel("F"), np.asarray(params.inertia_inv).ravel("F")])
+        self.plant[:] = np.concatenate([inertia, _sqrtm(self._terminal_weight(inertia)).ravel("F")])
+
+    def predict(self, x7: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """The model's attitude state (q, ω) one env step after x7 under torque tau (N·m)."""
+        inertia = [] if self.plant is None else [self.plant[:18]]
+        return np.array(self.first_step(x7, tau, *inertia)).ravel()
 
     def reset(self):
         self.plan.controls, self.plan.age = None, 0.0
@@ -490,13 +568,20 @@ class MPCExpert:
     """Split nonlinear MPC expert (see the module docstring); satisfies `envs.rollout.Controller`.
 
     Args:
-        params: nominal plant (`dynamics.PlantParams`) the controller plans with.
+        params: the plant (`dynamics.PlantParams`) the controller plans with: the env's nominal
+            model, or a true plant (a privileged expert, `from_env(env, plant=...)`). Its mass,
+            inertia and thrust gain are modelled exactly; a thrust misalignment turns the thrust
+            by the attitude's conjugate rotation (`dynamics.realised_thrust`), which couples
+            translation to attitude: the translation QP takes it at the measured attitude, held
+            over its horizon (`thrust_map`), exact while the attitude holds still.
         dt: env step (s); the action is re-computed at every step.
         action_low, action_high: actuator limits (6: N/kg LVLH thrust, N·m body torque); the
             optimisers' bounds, and a final clip.
         target_position: r̂ (m, LVLH); target velocity and rate are zero.
         target_quaternion: q̂ (scalar first, body→LVLH).
         keep_out_radius: radius (m) of the sphere around the chief the plan must avoid.
+        plant_input: build the attitude model with the inertia as an input, so that `set_plant`
+            can swap plants (the privileged experts' form; the nominal one bakes it in).
         **options: fields of `MPCConfig` (weights, horizons, solvers …).
 
     `act` is meant to be called along one trajectory (warm starts); call `reset()` before
@@ -510,12 +595,12 @@ class MPCExpert:
 
     def __init__(self, params: dynamics.PlantParams, dt: float, action_low, action_high,
                  target_position, target_quaternion=TASK.target_quaternion, keep_out_radius: float = TASK.keep_out_radius,
-                 **options):
+                 plant_input: bool = False, **options):
         unknown = set(options) - {f.name for f in fields(MPCConfig)}
         if unknown:
             raise TypeError(f"unknown MPC options: {sorted(unknown)}")
         cfg = MPCConfig(**options)
-        self.config, self.params, self.dt = cfg, params, float(dt)
+        self.config, self.dt, self.plant_input = cfg, float(dt), plant_input
         self.low = np.asarray(action_low, dtype=float).reshape(6)
         self.high = np.asarray(action_high, dtype=float).reshape(6)
         if not np.all(self.low < self.high):
@@ -531,16 +616,51 @@ class MPCExpert:
         self._trans = _TranslationQP(params, self.dt, self.low[:3], self.high[:3], self.target_position,
                                      Qt, Rt, Pt, cfg, keep_out_radius)
         self._att = _AttitudeSQP(params, self.dt, self.low[3:], self.high[3:], self.target_quaternion,
-                                 Qa, Ra, Pa, cfg)
-        self._J = np.asarray(params.inertia)
+                                 Qa, Ra, Pa, cfg, plant_input)
+        self.params = None
+        self._use(params)
         self.reset()
 
     @classmethod
-    def from_env(cls, env, **options) -> "MPCExpert":
-        """An expert for `env` (a `SpacecraftDocking-v0`, wrapped or not) from its nominal model."""
+    def from_env(cls, env, plant: dict | None = None, **options) -> "MPCExpert":
+        """An expert for `env` (a `SpacecraftDocking-v0`, wrapped or not) that plans with its nominal
+        model or, given a plant description (the dict ``info["plant"]`` holds at reset; keys left
+        out are the env's fixed plant's), with that plant: a privileged expert (`set_plant`-able)."""
         e = env.unwrapped
-        return cls(e.nominal_params, e.dt, e.action_low, e.action_high, e.target_position,
-                   e.target_quaternion, e.keep_out_radius, **options)
+        params = e.nominal_params if plant is None else e.plant_params(plant)
+        return cls(params, e.dt, e.action_low, e.action_high, e.target_position,
+                   e.target_quaternion, e.keep_out_radius, plant_input=plant is not None, **options)
+
+    def set_plant(self, params: dynamics.PlantParams) -> None:
+        """Plan with the plant `params` from now on (an expert built with `plant_input`); its
+        translation must be the same orbit's (mean motion)."""
+        if not self.plant_input:
+            raise RuntimeError("set_plant needs an MPCExpert built with plant_input=True")
+        if params.n != self.params.n:
+            raise ValueError(f"set_plant: mean motion {params.n!r} rad/s, the expert's QP was built for {self.params.n!r}")
+        if params != self.params:
+            self._att.set_inertia(params)
+            self._use(params)
+
+    def _use(self, params: dynamics.PlantParams) -> None:
+        self.params, self._J = params, np.asarray(params.inertia)
+        self._misaligned = params.thrust_misalignment is not None
+        nominal_thrust = params.thrust_gain == (1.0, 1.0, 1.0) and not self._misaligned
+        self._trans.set_thrust_map(None if nominal_thrust else self.thrust_map(self.target_quaternion))
+
+    def thrust_map(self, q) -> np.ndarray:
+        """M (3×3): at attitude q (scalar first) a command f (N/kg, LVLH) realises M f on this
+        expert's model (`dynamics.realised_thrust`, which is linear in f)."""
+        return np.array(dynamics.realised_thrust(tuple(q), tuple(np.eye(3)), self.params))
+
+    def predict(self, state: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The state (13) one env step after `state` under `action` (6) as this expert's model
+        predicts it: the translation QP's first node (thrust map at `state`'s attitude) and the
+        attitude SQP's first interval — to check the model against a plant."""
+        s, a = np.asarray(state, dtype=float), np.asarray(action, dtype=float)
+        A, B, c = self._trans.first
+        thrust = a[:3] if self._trans.M is None else self.thrust_map(s[6:10]) @ a[:3]
+        return np.concatenate([A @ s[:6] + B @ thrust + c, self._att.predict(s[6:13], a[3:])])
 
     def reset(self) -> None:
         """Forget plans, failure count and timings (call at the start of each episode)."""
@@ -557,6 +677,8 @@ class MPCExpert:
             s[6:10] /= np.linalg.norm(s[6:10])
         if s[6:10] @ self.target_quaternion < 0:  # q and −q are one attitude: take q̂'s hemisphere
             s[6:10] = -s[6:10]
+        if self._misaligned and np.all(np.isfinite(s[6:10])):  # the thrust's turn at this attitude
+            self._trans.set_thrust_map(self.thrust_map(s[6:10]))
         thrust = self._solve(self._trans, s[:6], np.zeros(3))
         damping = np.clip(np.nan_to_num(-self._J @ s[10:13]), self.low[3:], self.high[3:])
         torque = self._solve(self._att, s[6:13], damping)
@@ -578,3 +700,20 @@ class MPCExpert:
         if plan.controls is None or plan.age >= plan.duration:
             return safe
         return plan.at(plan.age + 0.5 * self.dt)
+
+
+class PrivilegedMPC(MPCExpert):
+    """The privileged expert: an `MPCExpert` whose model is, in every episode, that episode's true
+    plant (`env.unwrapped.true_params`: mass, inertia, thrust gain and misalignment, as the env's
+    ``randomize`` drew them or its fixed kwargs set them), taken at `reset()` — which rollouts call
+    right after the env's reset. The sensor noise is not part of the model."""
+
+    def __init__(self, env, **options):
+        self.env = env.unwrapped
+        e = self.env
+        super().__init__(e.true_params, e.dt, e.action_low, e.action_high, e.target_position, e.target_quaternion,
+                         e.keep_out_radius, plant_input=True, **options)
+
+    def reset(self) -> None:
+        self.set_plant(self.env.true_params)
+        super().reset()

@@ -118,6 +118,12 @@ def _mpc(env, checkpoint):
     return MPCExpert.from_env(env)
 
 
+def _mpc_privileged(env, checkpoint):
+    from ..dataset_tools.mpc import PrivilegedMPC
+
+    return PrivilegedMPC(env)
+
+
 def _pid(env, checkpoint):
     from .pid import PIDController
 
@@ -156,6 +162,7 @@ def _rl(env, checkpoint):
 
 CONTROLLERS: dict[str, ControllerSpec] = {
     "mpc": ControllerSpec(_mpc, "MPC"),
+    "mpc_privileged": ControllerSpec(_mpc_privileged, "MPC (true plant)"),
     "pid": ControllerSpec(_pid, "PID"),
     "pd": ControllerSpec(_pd, "PD"),
     "ram": ControllerSpec(_ram, "Ram (aimed at the chief)"),
