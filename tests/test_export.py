@@ -133,14 +133,19 @@ def test_importing_the_controller_loads_neither_torch_nor_lerobot():
     assert out.returncode == 0, out.stderr[-2000:]
 
 
-def test_the_pytorch_chunk_runs_through_a_trace_equal_to_the_module_and_dropped_by_train(checkpoint):
+def test_the_pytorch_chunk_runs_through_a_trace_equal_to_the_module_and_dropped_by_train_or_new_weights(checkpoint):
     policy = PolicyController(checkpoint).policy
     state = torch.randn(5, 13)
     with torch.no_grad():
         for b in (1, 5):  # traced at one batch size, run at any
-            assert torch.equal(policy.predict_action_chunk({"observation.state": state[:b]}), policy.dense_chunk(state[:b]))
+            torch.testing.assert_close(policy.predict_action_chunk({"observation.state": state[:b]}),
+                                       policy.dense_chunk(state[:b]), rtol=1e-4, atol=1e-5)
     assert policy._traced
     policy.train()
+    assert not policy._traced
+    policy.eval()
+    policy.predict_action_chunk({"observation.state": state})
+    policy.load_state_dict(policy.state_dict())
     assert not policy._traced
 
 

@@ -10,6 +10,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 import lerobot_ilsrd  # noqa: F401
 from lerobot_ilsrd.policies.ilsrd.configuration_ilsrd import ILSRDConfig
 from lerobot_ilsrd.envs.checks import ConfigFieldError
+from lerobot_ilsrd.policies.ilsrd.compact_ilsrd import CompactNetwork
 from lerobot_ilsrd.policies.ilsrd.modeling_ilsrd import ILSRDPolicy, densify
 from lerobot_ilsrd.policies.ilsrd.processor_ilsrd import make_ilsrd_pre_post_processors
 
@@ -315,3 +316,21 @@ def test_the_paper_preset_is_table_1_and_section_3_3():
     assert not cfg.multiscale_features and cfg.temporal_aggregation and cfg.kappa == 1 / 500
     assert not cfg.aggregation_renormalize  # w̃_i = w_i / Σ_{j=1..n} w_j also while fewer than n chunks exist
     assert cfg.physical_loss_weight > 0 and cfg.normalized_state_loss_weight > 0 and cfg.use_vae
+
+
+@pytest.mark.parametrize("kw, one_token", [
+    ({}, True), ({"pre_norm": True}, True), ({"positional_embedding": "paper"}, False),
+    ({"decoder_target": "zero"}, True), ({"decoder_target": "learnable"}, False),
+    ({"multiscale_features": False, "action_transform": "none"}, True),
+    ({"feedforward_activation": "gelu", "n_encoder_layers": 2, "n_decoder_layers": 3, "chunk_stride": 1}, True)])
+def test_the_compact_network_is_dense_chunk_rewritten(kw, one_token):
+    policy = ILSRDPolicy(config(**kw), dataset_stats=STATS).eval()
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():  # off the initialisation's zeros and ones (biases, LayerNorms, the learned target)
+        for p in policy.parameters():
+            p.add_(0.2 * torch.randn(p.shape, generator=g))
+    compact = CompactNetwork(policy).eval()
+    assert compact.decoder[0].identical == one_token and compact.head_folded
+    state = torch.randn(9, 13, generator=g)
+    with torch.no_grad():
+        torch.testing.assert_close(compact(state), policy.dense_chunk(state), rtol=1e-4, atol=2e-5)

@@ -45,7 +45,9 @@ def read_spec(folder: str | Path) -> dict:
 
 def load_session(path: str | Path) -> ort.InferenceSession:
     """An onnxruntime session of an ONNX file (an export folder's `model.onnx`) on one thread,
-    run sequentially; a ValueError naming the file if it cannot be loaded."""
+    run sequentially; a ValueError naming the file if it cannot be loaded. onnxruntime's
+    SkipLayerNormalization fusion is off: its kernel made `ilsrd`'s step slower here (batch 1:
+    0.22 → 0.20 ms without it; batch 25: 3.5 → 2.7 ms)."""
     path = Path(path)
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
@@ -54,43 +56,47 @@ def load_session(path: str | Path) -> ort.InferenceSession:
     if not path.is_file():
         raise ValueError(f"{path} does not exist")
     try:
-        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"],
+                                    disabled_optimizers=["SkipLayerNormFusion"])
     except Exception as e:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ValueError(f"{path} is not a loadable ONNX model ({reason})") from None
 
 
 class TemporalAggregation:
-    """LeRobot's `ACTTemporalEnsembler` in NumPy (float32, the same operations in the same
-    order): this step's action is the weighted mean Σ w_i a_i / Σ w_i over the chunks that
-    predicted it, w_i = exp(−coeff·i) with i = 0 the oldest, kept as a running mean per future
-    step. The count of chunks in each running mean follows from the number of updates alone
-    (step j ahead, after k updates: min(k, horizon − 1 − j)), so its weights are tabulated."""
+    """LeRobot's `ACTTemporalEnsembler` in NumPy (float32, to its rounding): this step's action
+    is the weighted mean Σ w_i a_i / Σ w_i over the chunks that predicted it, w_i = exp(−coeff·i)
+    with i = 0 the oldest. Kept as weighted sums per future step: the number of chunks behind
+    each (step j ahead, after k updates: min(k, horizon − 1 − j)) follows from k alone, so the
+    weight each new chunk gets and each step's Σ w_i are tabulated. The sums sit in a window
+    that slides along a buffer twice the horizon long, moved back once every horizon steps."""
 
     def __init__(self, coeff: float, horizon: int):
         weights = np.exp(-coeff * np.arange(horizon, dtype=np.float32))
-        cumsum = np.cumsum(weights)
-        counts = np.minimum(np.arange(horizon)[:, None], horizon - 1 - np.arange(horizon - 1))  # [k, j]
-        self._kept = cumsum[counts - 1][..., None]  # Σ w over the chunks already in the mean
-        self._new = weights[counts][..., None]  # the weight of this step's chunk
-        self._total = cumsum[counts][..., None]
+        counts = np.minimum(np.arange(horizon + 1)[:, None], horizon - 1 - np.arange(horizon))  # [k, j]
+        self._new = weights[counts][..., None]  # (horizon + 1, horizon, 1): this chunk's weight per step ahead
+        self._inverse_total = (1.0 / np.cumsum(weights)[counts[:, 0]]).astype(np.float32)  # 1 / Σ w_i of this step
+        self.horizon = horizon
         self.reset()
 
     def reset(self) -> None:
-        self._mean, self._updates = None, 0  # running means (B, horizon − 1, 6) of the steps ahead
+        self._sums, self._start, self._updates = None, 0, 0
 
     def update(self, chunk: np.ndarray) -> np.ndarray:
         """The chunk (B, horizon, 6) predicted at this step → this step's action (B, 6)."""
-        if self._mean is None:
-            mean = chunk.copy()
-        else:
-            k = min(self._updates, len(self._kept) - 1)
-            mean = self._mean * self._kept[k]
-            mean += chunk[:, :-1] * self._new[k]
-            mean /= self._total[k]
-            mean = np.concatenate([mean, chunk[:, -1:]], axis=1)
-        self._mean, self._updates = mean[:, 1:], self._updates + 1
-        return mean[:, 0]
+        h = self.horizon
+        if self._sums is None:
+            self._sums = np.zeros((len(chunk), 2 * h, chunk.shape[2]), dtype=np.float32)
+        k, start = min(self._updates, h), self._start
+        window = self._sums[:, start:start + h]
+        window += chunk * self._new[k]
+        action = window[:, 0] * self._inverse_total[k]
+        self._updates, self._start = self._updates + 1, start + 1
+        if self._start == h:  # slide back: the next window's first h − 1 sums to the front
+            self._sums[:, :h - 1] = self._sums[:, h:2 * h - 1]
+            self._sums[:, h - 1:] = 0.0
+            self._start = 0
+        return action
 
 
 class OnnxController:
@@ -104,7 +110,7 @@ class OnnxController:
     def __init__(self, folder: str | Path):
         self.spec = read_spec(folder)
         self.session = load_session(Path(folder) / MODEL_FILE)
-        self._input, self._output = self.spec["input"]["name"], self.spec["output"]["name"]
+        self._input, self._outputs = self.spec["input"]["name"], [self.spec["output"]["name"]]
         self.low = np.asarray(self.spec["action_low"], dtype=np.float32)
         self.high = np.asarray(self.spec["action_high"], dtype=np.float32)
         self._aggregation = (TemporalAggregation(self.spec["aggregation_coeff"], self.spec["horizon"])
@@ -121,7 +127,7 @@ class OnnxController:
     def chunk(self, observed_states: np.ndarray) -> np.ndarray:
         """One graph run: observed states (B, 13) → clipped action chunk (B, horizon, 6), float32."""
         feed = {self._input: np.asarray(observed_states, dtype=np.float32)}
-        return self.session.run([self._output], feed)[0]
+        return self.session.run(self._outputs, feed)[0]
 
     def act_batch(self, observed_states: np.ndarray) -> np.ndarray:
         if self._aggregation is not None:
@@ -131,7 +137,8 @@ class OnnxController:
                 self._queue, self._next = self.chunk(observed_states)[:, :self._n_action_steps], 0
             action = self._queue[:, self._next]
             self._next += 1
-        return np.clip(action, self.low, self.high).astype(np.float64)  # the mean of clipped actions, to the ulp
+        # the mean of clipped actions is within the limits to the ulp; np.clip costs 5 µs more
+        return np.minimum(np.maximum(action, self.low), self.high).astype(np.float64)
 
     def act(self, observed_state: np.ndarray) -> np.ndarray:
         return self.act_batch(np.asarray(observed_state)[None])[0]

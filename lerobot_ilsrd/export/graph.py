@@ -4,8 +4,9 @@ The graph maps observed 13-states (B, 13), float32 in physical units, to the den
 actions (B, horizon, 6) the policy predicts from them (LVLH thrust N/kg, body torque N·m):
 the preprocessor's normalisation, the network (`dense_chunk`: for `ilsrd` the transformer, the
 asinh decoding and the interpolation of knots to every step; for `vanilla_bc` its one action, a
-chunk of 1), the postprocessor's un-normalisation and clip to the actuator limits. It is
-stateless: `controller.OnnxController` aggregates the chunks of successive steps.
+chunk of 1), the postprocessor's un-normalisation and clip to the actuator limits; for `ilsrd`
+all of it as `compact_ilsrd.CompactNetwork`, rewritten for fewer nodes (opset 23's `Attention`
+among them). It is stateless: `controller.OnnxController` aggregates the chunks of successive steps.
 """
 
 from __future__ import annotations
@@ -20,15 +21,17 @@ import numpy as np
 import torch
 from lerobot.configs import FeatureType, PreTrainedConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
+from onnxscript import opset23 as op23
 from torch import Tensor, nn
 
 from ..controllers.policy import PolicyController
 from ..dataset_tools.provenance import write_atomic
 from ..envs.task import TASK
+from ..policies.ilsrd.compact_ilsrd import CompactNetwork, scaled_attention
 from . import MODEL_FILE, SPEC_FILE
 from .controller import FORMAT, FORMAT_VERSION, load_session
 
-OPSET = 18
+OPSET = 23  # the first with a standard `Attention` op
 INPUT, OUTPUT = "observed_state", "action_chunk"
 # The processor steps the graph reproduces, by registry name, in order (ours: `make_ilsrd_pre_post_processors`).
 PIPELINES = {"policy_preprocessor.json": ["rename_observations_processor", "to_batch_processor",
@@ -90,6 +93,33 @@ def action_schedule(config) -> dict:
             "n_action_steps": config.n_action_steps}
 
 
+@torch.library.custom_op("ilsrd::attention", mutates_args=())
+def attention(q: Tensor, k: Tensor, v: Tensor, heads: int) -> Tensor:
+    """`compact_ilsrd.scaled_attention` as one op, exported as one ONNX `Attention` node in its
+    3-D form (no reshapes or transposes around it)."""
+    return scaled_attention(q, k, v, heads)
+
+
+@attention.register_fake
+def _(q, k, v, heads):
+    return q.new_empty(q.shape[:-1] + v.shape[-1:])
+
+
+def _attention_onnx(q, k, v, heads: int):
+    return op23.Attention(q, k, v, q_num_heads=heads, kv_num_heads=heads, scale=1.0)[0]
+
+
+def compact_step(controller: PolicyController) -> nn.Module:
+    """observed states (B, 13), physical → clipped action chunk (B, horizon, 6), physical: an
+    `ilsrd` checkpoint's `ControlStep` as `CompactNetwork`, the processors' maps folded in."""
+    normalizer = controller.preprocessor.steps[-1]
+    unnormalizer, clip = controller.postprocessor.steps[:2]
+    return CompactNetwork(controller.policy,
+                          normalize=lambda x: normalizer._apply_transform(x, OBS_STATE, FeatureType.STATE),
+                          unnormalize=lambda x: unnormalizer._apply_transform(x, ACTION, FeatureType.ACTION, inverse=True),
+                          bounds=(clip.low, clip.high), attend=attention)
+
+
 class ControlStep(nn.Module):
     """observed states (B, 13), physical → clipped action chunk (B, horizon, 6), physical: the
     loaded checkpoint's own processor steps around its `dense_chunk`."""
@@ -145,16 +175,19 @@ def export(policy_path: Path, output_dir: Path, digest: str) -> dict:
     ExportError for a checkpoint it cannot represent or a graph off PyTorch by more than TOLERANCE."""
     config = exportable_config(policy_path)
     controller = PolicyController(policy_path)
-    step = ControlStep(controller).eval()
+    # `ilsrd` rewritten for a small graph; `ControlStep` is the checkpoint's own steps as they are.
+    step = (compact_step(controller) if config.type == "ilsrd" else ControlStep(controller)).eval()
+    clip = controller.postprocessor.steps[1]
     tmp = output_dir / f".{MODEL_FILE}.tmp"
     logging.getLogger("onnxscript").setLevel(logging.ERROR)  # its optimiser's notes on each constant fold
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # torch.export's notes on the traced code
         program = torch.onnx.export(step, (torch.zeros(2, 13),), dynamo=True, external_data=False, optimize=True,
                                     opset_version=OPSET, input_names=[INPUT], output_names=[OUTPUT], verbose=False,
-                                    dynamic_shapes={"observed_state": {0: torch.export.Dim("batch")}})
+                                    custom_translation_table={torch.ops.ilsrd.attention.default: _attention_onnx},
+                                    dynamic_shapes=({0: torch.export.Dim("batch")},))
     program.save(tmp)
-    states, bound = verification_states(), np.maximum(np.abs(step.low.numpy()), np.abs(step.high.numpy()))
+    states, bound = verification_states(), np.maximum(np.abs(np.asarray(clip.low)), np.abs(np.asarray(clip.high)))
     error = max_relative_error(controller, load_session(tmp), states, bound)
     if not error <= TOLERANCE:
         tmp.unlink()
@@ -170,7 +203,7 @@ def export(policy_path: Path, output_dir: Path, digest: str) -> dict:
                        "units": "actions of this and the next horizon-1 steps: LVLH thrust N/kg, body torque N·m, "
                                 "clipped to action_low/high"},
             **schedule,
-            "action_low": list(step.clip.low), "action_high": list(step.clip.high),
+            "action_low": list(clip.low), "action_high": list(clip.high),
             "verification": {"states": len(states), "max_error_of_bound": error, "tolerance_of_bound": TOLERANCE}}
     (output_dir / SPEC_FILE).unlink(missing_ok=True)  # never an old spec beside the new graph
     os.replace(tmp, output_dir / MODEL_FILE)

@@ -175,6 +175,7 @@ class ILSRDPolicy(PreTrainedPolicy):
         none), must hold the state and action mean/std."""
         super().__init__(config)
         self._trace_enabled, self._traced = False, {}  # see `trace_inference`; a plain dict, outside the module tree
+        self.register_load_state_dict_post_hook(lambda module, keys: module._traced.clear())
         config.validate_features()
         self.config = config
         self.model = ILSRD(config)
@@ -283,20 +284,24 @@ class ILSRDPolicy(PreTrainedPolicy):
         return super()._apply(fn, *args, **kwargs)
 
     def trace_inference(self, enabled: bool = True) -> None:
-        """Evaluate `dense_chunk` in predict_action_chunk through a TorchScript trace (made on
-        first use, sharing the weights, any batch size; made again after train() or a move):
-        the same operations without the Python dispatch of ~40 module calls, which is most of a
-        batch-1 step on CPU. Off by default, as forward hooks inside the network see no traced
-        call; `PolicyController` turns it on."""
+        """Evaluate `dense_chunk` in predict_action_chunk through a frozen TorchScript trace of its
+        rewrite for fewer operations (`compact_ilsrd.CompactNetwork`; `dense_chunk` itself for
+        state targets), made on first use from the weights of then, at any batch size, and made
+        again after train(), a move or load_state_dict: the same function without the Python
+        dispatch of ~40 module calls, which is most of a batch-1 step on CPU. Off by default, as
+        forward hooks inside the network see no traced call; `PolicyController` turns it on."""
         self._trace_enabled = enabled
         self._traced.clear()
 
     def _traced_dense_chunk(self) -> torch.jit.ScriptModule:
         if "dense_chunk" not in self._traced:
+            from .compact_ilsrd import CompactNetwork  # it imports `densify` from here
+
+            network = CompactNetwork(self) if self.config.prediction == "action" else _DenseChunk(self)
             with warnings.catch_warnings():  # shape reads inside torch's attention, constant here
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
-                self._traced["dense_chunk"] = torch.jit.trace(
-                    _DenseChunk(self), self.state_mean.new_zeros(2, dyn.STATE_DIM), check_trace=False)
+                traced = torch.jit.trace(network.eval(), self.state_mean.new_zeros(2, dyn.STATE_DIM), check_trace=False)
+            self._traced["dense_chunk"] = torch.jit.freeze(traced)
         return self._traced["dense_chunk"]
 
     @torch.no_grad()
