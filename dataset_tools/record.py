@@ -8,9 +8,16 @@ With ``--workers`` > 1 the parts are recorded by worker tasks (``--backend local
 here; ``ray``: Ray tasks, `lerobot_ilsrd.parallel`), each in its own scratch directory, and come
 back to the recorder as bytes: the workers need no filesystem shared with ``<root>``.
 
-Per-episode metadata (seed, initial state, solver failures, status, docking, CS, SEC, the
-settings digest, ...) is kept beside LeRobot's own files in ``meta/ilsrd_episodes.jsonl``, one
-line per episode in episode-index order; the recording settings are in ``meta/ilsrd_recording.json``.
+Per-episode metadata (seed, initial state, the expert that labelled it and the plant it flew,
+solver failures, status, docking, CS, SEC, the settings digest, ...) is kept beside LeRobot's own
+files in ``meta/ilsrd_episodes.jsonl``, one line per episode in episode-index order; the
+recording settings (expert, ``randomize`` ranges, DART σ, ...) are in ``meta/ilsrd_recording.json``.
+
+Randomised plants and DART. ``--randomize`` draws each episode's true plant and sensor
+(`envs.randomization`, from the episode's seed); ``--expert mpc_privileged`` labels with the MPC
+planning on that episode's true plant (`mpc.PrivilegedMPC`) where ``mpc`` plans on the nominal
+model; ``--dart-sigma`` executes the expert's action plus Gaussian noise (std σ · the action
+bound, clipped to the bounds) while the dataset records the clean expert action.
 
 Reliability. A run holds an advisory lock on ``<root>.lock`` (released by the kernel when its
 holder dies, so a stale lock file never blocks): a second recorder on the same root refuses to
@@ -42,6 +49,7 @@ import sys
 import tarfile
 import tempfile
 import threading
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -49,6 +57,7 @@ import numpy as np
 
 from .. import parallel
 from ..envs import dynamics as dyn
+from ..envs import randomization
 from . import seeds
 from ..envs import metrics
 from ..envs.docking_env import TASK_DESCRIPTION
@@ -71,7 +80,9 @@ FAULT_POINTS = ("merge-aggregated", "merge-staged", "merge-root-moved", "merge-s
                 "merge-part-removed")
 TARGET_COVERAGE_RANGE = (0.02, 3.0)  # m from the docking port (target coverage starts)
 TARGET_COVERAGE_SPEED = 0.05  # m/s, their top speed
-EXPERTS = ("mpc", "pd")  # the controllers that label demonstrations: the paper's MPC, a fast PD reference
+# The controllers that label demonstrations: the paper's MPC (nominal model), the MPC planning on
+# each episode's true plant, a fast PD reference.
+EXPERTS = ("mpc", "mpc_privileged", "pd")
 REPO_ID_PATTERN = re.compile(r"^[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*$")
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": (dyn.STATE_DIM,), "names": list(dyn.STATE_NAMES)},
@@ -98,14 +109,25 @@ class RecordingSettings:
     max_initial_speed: float = 1.0
     # Fraction of coverage episodes that start near the docking port instead (`coverage_start`).
     target_coverage: float = 0.0
+    # Per-episode plant and sensor ranges, the env's `randomize` ({key: [low, high]}; {}: none).
+    randomize: dict = field(default_factory=dict)
+    # DART: executed-action noise std as a fraction of the action bound (not with action_noise_std).
+    dart_sigma: float = 0.0
+
+    def __post_init__(self):
+        if self.dart_sigma and any(self.action_noise_std):
+            raise ValueError(f"dart_sigma ({self.dart_sigma}) and action_noise_std ({self.action_noise_std}) both "
+                             "set executed-action noise: pass one")
 
     @property
     def digest(self) -> str:
-        """What keys the parts recorded with these settings (`provenance.settings_digest`); a
-        zero `target_coverage` is left out, so parts recorded before that field keep their key."""
+        """What keys the parts recorded with these settings (`provenance.settings_digest`); a zero
+        `target_coverage` or `dart_sigma` and an empty `randomize` are left out, so parts recorded
+        before those fields keep their key."""
         fields = asdict(self)
-        if not fields["target_coverage"]:
-            del fields["target_coverage"]
+        for name in ("target_coverage", "randomize", "dart_sigma"):
+            if not fields[name]:
+                del fields[name]
         return settings_digest(fields)
 
     def make_env(self):
@@ -113,18 +135,26 @@ class RecordingSettings:
 
         return gym.make(GYM_ID, max_episode_steps=self.episode_steps,
                         obs_noise_std=self.obs_noise_std, separation_range=self.separation_range,
-                        max_initial_rate=self.max_initial_rate, **self.env_kwargs)
+                        max_initial_rate=self.max_initial_rate,
+                        **({"randomize": self.randomize} if self.randomize else {}), **self.env_kwargs)
+
+    def execution_noise_std(self, action_high: np.ndarray) -> np.ndarray:
+        """The executed-action noise std per action component (6: N/kg, N·m)."""
+        return self.dart_sigma * np.asarray(action_high, dtype=float) if self.dart_sigma \
+            else np.repeat(np.asarray(self.action_noise_std, dtype=float), 3)
 
 
 @dataclass(frozen=True)
 class EpisodeJob:
     """One episode to record: `key` names its part and its metadata line; it starts from
-    `reset(seed)` or, if given, from `initial_state`, and runs at most `steps` steps."""
+    `reset(seed)` or, if given, from `initial_state` (and on the plant `plant`, an
+    ``info["plant"]`` dict, instead of the one the seed draws), and runs at most `steps` steps."""
 
     key: str
     seed: int
     initial_state: tuple[float, ...] | None = None
     steps: int | None = None
+    plant: dict | None = None
 
 
 def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.ndarray:
@@ -183,6 +213,26 @@ def _embed_images_if_any(dataset):
     if any(isinstance(f, datasets.Image) for f in dataset.features.values()):
         return _LEROBOT_EMBED_IMAGES(dataset)
     return dataset
+
+
+def parse_randomize(items: list[str]) -> dict:
+    """``--randomize`` items as the env's ranges {key: [low, high]}: preset names (their ranges;
+    `randomization.PRESETS`) and KEY=LO:HI items, later items overriding earlier ones, checked as
+    the env checks them; ValueError naming the bad item."""
+    spans = {}
+    for item in items:
+        key, sep, span = item.partition("=")
+        low, colon, high = span.partition(":")
+        if not sep:
+            spans.update(randomization.ranges(item))
+            continue
+        try:
+            spans[key] = (float(low), float(high)) if colon else None
+        except ValueError:
+            spans[key] = None
+        if spans[key] is None:
+            raise ValueError(f"items must be a preset name {tuple(randomization.PRESETS)} or KEY=LO:HI, got {item!r}")
+    return {key: list(span) for key, span in randomization.ranges(spans).items()}
 
 
 def make_expert(name: str, env):
@@ -250,11 +300,12 @@ def store_part(files: bytes, part_dir: Path) -> None:
 
 
 class _ExecutionNoise:
-    """The expert with Gaussian noise on the executed action (std per thrust / torque axis);
-    `label` keeps what the expert asked for, which is what the dataset records."""
+    """The expert with Gaussian noise on the executed action (std per action component, 6),
+    clipped to the action bounds; `label` keeps what the expert asked for, which is what the
+    dataset records."""
 
-    def __init__(self, expert, noise_std, rng: np.random.Generator):
-        self.expert, self.noise, self.rng = expert, np.repeat(np.asarray(noise_std, dtype=float), 3), rng
+    def __init__(self, expert, noise_std, rng: np.random.Generator, low, high):
+        self.expert, self.noise, self.rng, self.low, self.high = expert, noise_std, rng, low, high
         self.label = None
 
     def reset(self) -> None:
@@ -262,7 +313,9 @@ class _ExecutionNoise:
 
     def act(self, observed_state: np.ndarray) -> np.ndarray:
         self.label = self.expert.act(observed_state)
-        return self.label + self.noise * self.rng.standard_normal(6) if self.noise.any() else self.label
+        if not self.noise.any():
+            return self.label
+        return np.clip(self.label + self.noise * self.rng.standard_normal(6), self.low, self.high)
 
 
 def _record_episode(ds, env, expert, job: EpisodeJob, settings: RecordingSettings, position: int) -> dict:
@@ -270,9 +323,10 @@ def _record_episode(ds, env, expert, job: EpisodeJob, settings: RecordingSetting
     episode's metadata."""
     from tqdm import tqdm
 
-    # executed-action noise from its own stream, independent of the env's
-    controller = _ExecutionNoise(expert, settings.action_noise_std, np.random.default_rng([job.seed, 1]))
     base = env.unwrapped
+    # executed-action noise from its own stream, independent of the env's
+    controller = _ExecutionNoise(expert, settings.execution_noise_std(base.action_high),
+                                 np.random.default_rng([job.seed, 1]), base.action_low, base.action_high)
     steps = settings.episode_steps if job.steps is None else job.steps
     bar = tqdm(total=steps, desc=job.key, unit="step", leave=False, position=position, mininterval=1.0, disable=None)
 
@@ -283,13 +337,14 @@ def _record_episode(ds, env, expert, job: EpisodeJob, settings: RecordingSetting
                       "task": TASK_DESCRIPTION})
         bar.update()
 
-    options = None if job.initial_state is None else {"initial_state": np.asarray(job.initial_state)}
+    options = {"initial_state": None if job.initial_state is None else np.asarray(job.initial_state),
+               "plant": job.plant}
     traj = rollout(env, controller, seed=job.seed, options=options, max_steps=steps, on_step=write_frame)
     bar.close()
     ds.save_episode()
     m = metrics.episode_metrics(traj.states, traj.actions, metrics.DockingTask.from_env(env))
     return {"key": job.key, "seed": job.seed, "length": len(traj.actions), "initial_state": traj.states[0].tolist(),
-            "status": traj.status, "docked": m["success"], "dock_step": m["dock_step"], "cs": m["cs"],
+            "expert": settings.expert, "plant": base.plant, "status": traj.status, "docked": m["success"], "dock_step": m["dock_step"], "cs": m["cs"],
             "sec": m["sec"], "ttp": m["ttp"], "trp": m["trp"], "esr": m["esr"],
             "solver_failures": int(getattr(expert, "solver_failures", 0))}
 
@@ -509,9 +564,11 @@ def write_card(root: Path, repo_id: str, episodes: list[dict]) -> None:
 
     settings = json.loads((root / SETTINGS_FILE).read_text())
     docked = sum(e["docked"] for e in episodes)
+    experts = Counter(e.get("expert", settings["expert"]) for e in episodes)  # DAgger may label with another
+    by = ", ".join(f"`{name}` ({count})" for name, count in experts.items())
     text = (f"Expert demonstrations of 6-DOF spacecraft rendezvous and docking (`SpacecraftDocking-v0`, "
-            f"lerobot-ilsrd), recorded by the `{settings['expert']}` expert at {FPS} fps: {len(episodes)} episodes, "
-            f"{docked} docked. `observation.state` = relative position (m, LVLH), velocity (m/s), attitude "
+            f"lerobot-ilsrd), labelled at {FPS} fps by the experts (episodes): {by}; {len(episodes)} episodes, "
+            f"{docked} docked. Each episode's expert and true plant are in its metadata. `observation.state` = relative position (m, LVLH), velocity (m/s), attitude "
             f"quaternion (scalar first), body rate (rad/s); `action` = thrust acceleration (N/kg, LVLH) and "
             f"torque (N·m, body). Settings: `{json.dumps(settings)}`. Per-episode metadata: `{EPISODES_FILE}`.")
     info = LeRobotDatasetMetadata(repo_id, root=root).info
@@ -676,10 +733,21 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "1,000,000+seed+i; see lerobot_ilsrd.dataset_tools.seeds)")
     p.add_argument("--workers", type=int, default=1, help="episodes (parts) recorded at a time")
     parallel.add_arguments(p, "the parts are recorded")
-    p.add_argument("--expert", choices=EXPERTS, default="mpc")
+    p.add_argument("--expert", choices=EXPERTS, default="mpc",
+                   help="the labeller: mpc (the MPC planning on the nominal model), mpc_privileged (the MPC "
+                        "planning on each episode's true plant: mass, inertia, thrust gain, misalignment), pd")
+    p.add_argument("--randomize", nargs="+", default=None, metavar="PRESET|KEY=LO:HI",
+                   help="draw each episode's true plant and sensor from these uniform ranges (from its seed): a "
+                        f"preset ({', '.join(randomization.PRESETS)}) and/or KEY=LO:HI with KEY one of "
+                        f"{', '.join(randomization.RANGES)} (e.g. mass_factor=0.8:1.2 thrust_gain=0.7:1 "
+                        "noise_scale=0:3); see lerobot_ilsrd.envs.randomization")
     p.add_argument("--obs-noise-std", type=float, default=0.0, help="sensor noise std on every state component")
     p.add_argument("--action-noise-std", type=float, nargs=2, default=(0.0, 0.0), metavar=("THRUST", "TORQUE"),
                    help="Gaussian noise on the EXECUTED action (N/kg, N·m); the clean expert action is recorded")
+    p.add_argument("--dart-sigma", type=float, default=0.0, metavar="FRACTION",
+                   help="DART: the EXECUTED action is the expert's plus Gaussian noise of std FRACTION × the action "
+                        "bound per component (e.g. 0.1: 0.02 N/kg, 0.8 N·m), clipped to the bounds; the recorded label "
+                        "is the expert's clean action (not with --action-noise-std)")
     p.add_argument("--separation-range", type=float, nargs=2, default=TASK.separation_range, metavar=("LO", "HI"),
                    help="start separation range (m); e.g. 2 125 covers transients at every range")
     p.add_argument("--max-initial-rate", type=float, default=TASK.max_initial_rate,
@@ -719,6 +787,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(str(e))
     if min(args.action_noise_std) < 0:
         p.error(f"--action-noise-std must be >= 0, got {args.action_noise_std}")
+    if not 0 <= args.dart_sigma <= 1:  # also refuses nan
+        p.error(f"--dart-sigma must be in [0, 1] (a fraction of the action bound), got {args.dart_sigma}")
+    if args.dart_sigma and any(args.action_noise_std):
+        p.error("--dart-sigma and --action-noise-std both add executed-action noise: pass one")
+    try:
+        randomize = parse_randomize(args.randomize or [])
+    except ValueError as e:
+        p.error(f"--randomize: {e}")
     if not 0 <= args.target_coverage <= 1:  # also refuses nan
         p.error(f"--target-coverage must be in [0, 1], got {args.target_coverage}")
     lo, hi = args.separation_range
@@ -741,7 +817,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         action_noise_std=tuple(args.action_noise_std), separation_range=tuple(args.separation_range),
         max_initial_rate=args.max_initial_rate, coverage_steps=args.coverage_steps,
         coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed,
-        target_coverage=args.target_coverage)
+        target_coverage=args.target_coverage, randomize=randomize, dart_sigma=args.dart_sigma)
     try:
         env = args.settings.make_env().unwrapped
     except ValueError as e:

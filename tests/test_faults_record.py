@@ -231,8 +231,10 @@ def test_a_part_recorded_with_other_settings_is_refused(tmp_path):
     assert stale.is_dir()  # refused, not deleted
     shutil.rmtree(stale)
     assert rec.record(REPO, root, 2, 0, SETTINGS, resume=True) == 2
-    # the key of settings without target coverage is the one parts had before that field existed
-    digest = settings_digest({k: v for k, v in asdict(SETTINGS).items() if k != "target_coverage"})
+    # the key of settings without target coverage, randomisation or DART is the one parts had before
+    # those fields existed
+    digest = settings_digest({k: v for k, v in asdict(SETTINGS).items()
+                              if k not in ("target_coverage", "randomize", "dart_sigma")})
     assert SETTINGS.digest == digest
     assert all(m["length"] == STEPS and m["settings_digest"] == digest for m in rec.recorded_episodes(root))
 

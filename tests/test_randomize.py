@@ -149,3 +149,176 @@ def test_lerobot_env_config_randomises_its_vector_envs():
     assert make_env_config("spacecraft_docking", randomize="wide").gym_kwargs["randomize"] == "wide"
     with pytest.raises(ConfigFieldError, match=r"env \(spacecraft_docking\): randomize\['mass_factor'\]"):
         make_env_config("spacecraft_docking", randomize={"mass_factor": [1.2, 0.8]})
+
+
+# --------------------------------------------------------------------------- the privileged expert
+def random_states(rng, n, still=False):
+    q = rng.standard_normal((n, 4))
+    w = np.zeros((n, 3)) if still else rng.uniform(-1, 1, (n, 3))
+    return np.hstack([rng.uniform(-50, 50, (n, 3)), rng.uniform(-0.5, 0.5, (n, 3)),
+                      q / np.linalg.norm(q, axis=1, keepdims=True), w])
+
+
+def random_actions(rng, n, torque=True):
+    a = rng.uniform(-1, 1, (n, 6)) * np.r_[[0.2] * 3, [8.0] * 3]
+    a[:, 3:] *= torque
+    return a
+
+
+def test_privileged_model_is_the_true_plant_and_the_nominal_model_is_not():
+    from lerobot_ilsrd.dataset_tools.mpc import MPCExpert
+
+    rng = np.random.default_rng(0)
+    env = SpacecraftDockingEnv(randomize={"mass_factor": (1.2, 1.3), "inertia_factor": (1.3, 1.5),
+                                          "thrust_gain": (0.6, 0.8)})
+    _, info = env.reset(seed=2)
+    privileged = MPCExpert.from_env(env, plant=info["plant"], compile_residual=False)
+    nominal = MPCExpert.from_env(env, compile_residual=False)
+    truth = dyn.Plant(env.true_params, env.dt)
+    assert privileged.params == env.true_params
+    for s, a in zip(random_states(rng, 20), random_actions(rng, 20)):
+        np.testing.assert_allclose(privileged.predict(s, a), truth.step(s, a), rtol=0, atol=1e-12)
+        off = np.abs(nominal.predict(s, a) - truth.step(s, a))
+        assert off[3:6].max() > 5e-4 and off[10:].max() > 1e-3  # m/s and rad/s after one step
+        np.testing.assert_allclose(nominal.predict(s, a), dyn.Plant(env.nominal_params, env.dt).step(s, a),
+                                   rtol=0, atol=1e-12)
+
+    # A misalignment turns the thrust with the attitude: the model holds the measured attitude over
+    # the step, so it is exact while the attitude holds still and close to it while it turns.
+    env = SpacecraftDockingEnv(thrust_misalignment_deg=10.0, thrust_gain=0.8, mass_factor=1.2)
+    privileged = MPCExpert.from_env(env, plant=env.plant, compile_residual=False)
+    nominal = MPCExpert.from_env(env, compile_residual=False)
+    truth = dyn.Plant(env.true_params, env.dt)
+    for s, a in zip(random_states(rng, 10, still=True), random_actions(rng, 10, torque=False)):
+        np.testing.assert_allclose(privileged.predict(s, a), truth.step(s, a), rtol=0, atol=1e-12)
+    for s, a in zip(random_states(rng, 10), random_actions(rng, 10)):
+        step = truth.step(s, a)
+        np.testing.assert_allclose(privileged.predict(s, a)[6:], step[6:], rtol=0, atol=1e-12)
+        assert np.abs(privileged.predict(s, a) - step)[3:6].max() < 0.1 * np.abs(nominal.predict(s, a) - step)[3:6].max()
+
+
+def test_privileged_expert_takes_each_episodes_plant():
+    """`PrivilegedMPC` swaps its model at every reset (no rebuild): the same actions as an expert
+    built for that episode's plant; a nominal expert refuses a plant."""
+    from lerobot_ilsrd.dataset_tools.mpc import MPCExpert, PrivilegedMPC
+    from lerobot_ilsrd.envs.rollout import rollout
+
+    env = gym.make("SpacecraftDocking-v0", randomize="wide")
+    expert = PrivilegedMPC(env, compile_residual=False)
+    params = []
+    for seed in (0, 1):
+        traj = rollout(env, expert, seed=seed, max_steps=60)
+        params.append(expert.params)
+        assert expert.params == env.unwrapped.true_params and expert.solver_failures == 0
+        assert np.isfinite(traj.actions).all() and traj.status == "running"
+    assert params[0] != params[1]
+    built = MPCExpert.from_env(env, plant=env.unwrapped.plant, compile_residual=False)
+    obs, _ = env.reset(seed=1)
+    expert.reset()
+    for _ in range(5):
+        a = expert.act(obs["agent_pos"])
+        np.testing.assert_allclose(a, built.act(obs["agent_pos"]), rtol=1e-9, atol=1e-12)
+        obs, *_ = env.step(a)
+    with pytest.raises(RuntimeError, match="plant_input"):
+        MPCExpert.from_env(env, compile_residual=False).set_plant(env.unwrapped.true_params)
+
+
+# --------------------------------------------------------------------------- recording and DAgger
+REPO = "local/test_randomize"
+
+
+def test_record_on_randomised_plants_with_the_privileged_expert_and_dart(tmp_path):
+    """ilsrd-record --randomize --expert mpc_privileged --dart-sigma: the metadata names the expert
+    and each episode's plant (the seed's draw); the labels are the expert's clean actions (a fresh
+    expert fed the recorded observations gives them), the executed ones had the DART noise (the
+    true plant flown with them reproduces the recorded states)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_ilsrd.dataset_tools import record as rec
+
+    root = tmp_path / "ds"
+    rec.main(["--root", str(root), "--repo-id", REPO, "--num-episodes", "2", "--episode-steps", "25", "--randomize",
+              "wide", "noise_scale=0:0", "--expert", "mpc_privileged", "--dart-sigma", "0.1"])
+    settings = rec.load_settings(root)
+    assert (settings.expert, settings.dart_sigma) == ("mpc_privileged", 0.1)
+    assert settings.randomize == {**{k: list(v) for k, v in randomization.PRESETS["wide"].items()},
+                                  "noise_scale": [0.0, 0.0]}
+    assert "`mpc_privileged` (2)" in (root / "README.md").read_text()
+    data = LeRobotDataset(REPO, root=root).hf_dataset.with_format("numpy")
+    episode, states, labels = (np.stack(data[k]) for k in ("episode_index", "observation.state", "action"))
+    env = settings.make_env()
+    base = env.unwrapped
+    episodes = rec.recorded_episodes(root)
+    assert episodes[0]["plant"] != episodes[1]["plant"]
+    for i, meta in enumerate(episodes):
+        _, info = env.reset(seed=meta["seed"])
+        assert meta["expert"] == "mpc_privileged" and meta["plant"] == info["plant"]
+        assert meta["plant"]["obs_noise_std"] == [0.0] * 13
+        expert = rec.make_expert("mpc_privileged", env)
+        expert.reset()
+        obs, recorded = states[episode == i], labels[episode == i]
+        clean = np.array([expert.act(o) for o in obs])
+        np.testing.assert_array_equal(clean.astype(np.float32), recorded)
+        noise = np.random.default_rng([meta["seed"], 1])
+        plant = dyn.Plant(base.true_params, base.dt)
+        s = np.asarray(meta["initial_state"])
+        for t in range(len(obs) - 1):
+            executed = np.clip(clean[t] + 0.1 * base.action_high * noise.standard_normal(6), base.action_low,
+                               base.action_high)
+            assert not np.array_equal(plant.step(s, clean[t]).astype(np.float32), obs[t + 1])
+            s = plant.step(s, executed)
+            np.testing.assert_array_equal(s.astype(np.float32), obs[t + 1])
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--randomize", "extreme"], "--randomize: randomize (a preset name) must be one of ('mild', 'wide')"),
+    (["--randomize", "mass_factor=1.2:0.8"], "--randomize: randomize['mass_factor'] must be a range"),
+    (["--randomize", "thrust_gain=0:1"], "--randomize: randomize['thrust_gain'] must be a range (low, high) of "
+                                         "finite numbers with low <= high, each > 0, got (0.0, 1.0)"),
+    (["--randomize", "mass_factor=1"], "--randomize: items must be a preset name ('mild', 'wide') or KEY=LO:HI"),
+    (["--randomize", "gain=0.7:1"], "--randomize: randomize key must be one of"),
+    (["--randomize", "noise_scale=0:3", "--obs-noise-std", "0.01"], "obs_noise_std is set too"),
+    (["--dart-sigma", "1.5"], "--dart-sigma must be in [0, 1] (a fraction of the action bound), got 1.5"),
+    (["--dart-sigma", "nan"], "--dart-sigma must be in [0, 1]"),
+    (["--dart-sigma", "0.1", "--action-noise-std", "0.01", "0"], "--dart-sigma and --action-noise-std both"),
+    (["--expert", "privileged"], "--expert: invalid choice: 'privileged'"),
+])
+def test_bad_record_flags_are_one_line_errors(argv, match, capsys, tmp_path):
+    from lerobot_ilsrd.dataset_tools import record as rec
+
+    with pytest.raises(SystemExit):
+        rec.parse_args(["--root", str(tmp_path / "ds"), *argv])
+    err = capsys.readouterr().err
+    assert match in err and err.strip().splitlines()[-1].startswith("ilsrd-record: error: ")
+    assert not (tmp_path / "ds").exists()
+
+
+def test_dagger_labels_segments_on_their_rollouts_plants(tmp_path):
+    """DAgger's --expert/--randomize/--dart-sigma replace the dataset's settings for the new
+    segments, which fly the plants of the rollouts they continue and are keyed apart from the
+    dataset's own labelling."""
+    import argparse
+
+    from lerobot_ilsrd.dataset_tools import record as rec
+    from lerobot_ilsrd.workflows import dagger
+
+    recorded = rec.RecordingSettings(expert="pd", episode_steps=20)
+    root = tmp_path / "ds"
+    rec.create_root(root, REPO, recorded)
+    args = argparse.Namespace(expert="mpc_privileged", randomize=["mild"], dart_sigma=0.05, rollout_steps=20,
+                              label_every=10, segment_steps=8)
+    settings = dagger.labelling_settings(recorded, args)
+    assert (settings.expert, settings.dart_sigma, settings.episode_steps) == ("mpc_privileged", 0.05, 20)
+    assert dagger.labelling_settings(recorded, argparse.Namespace(expert=None, randomize=None,
+                                                                  dart_sigma=None)) == recorded
+    env = settings.make_env()
+    visited = []
+    for seed in (500_000, 500_001):  # as `visited_states` gives them: a rollout's states and its plant
+        _, info = env.reset(seed=seed)
+        visited.append((seed, 10, env.unwrapped.state, info["plant"]))
+    jobs = dagger.segment_jobs(visited, 1, "0" * 16, args, settings.digest)
+    assert jobs[0].key != dagger.segment_jobs(visited, 1, "0" * 16, args)[0].key
+    assert rec.run_jobs(REPO, root, jobs, settings) == 2
+    for meta, (_, _, state, plant) in zip(rec.recorded_episodes(root), visited):
+        assert meta["expert"] == "mpc_privileged" and meta["plant"] == plant and meta["length"] == 8
+        assert np.allclose(meta["initial_state"], state)
