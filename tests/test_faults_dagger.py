@@ -124,6 +124,9 @@ def test_the_output_dir_moves_alone_or_with_its_dataset_and_a_moved_dataset_alon
     ("--num-workers", "-2", "--num-workers must be >= 0, got -2"),
     ("--policy-path", "/nonexistent", "--policy-path /nonexistent is not a pretrained_model folder"),
     ("--decay-lr", "nan", "--decay-lr must be finite and >= 0, got nan"),
+    ("--dart-sigma", "2", "--dart-sigma must be in [0, 1] (a fraction of the action bound), got 2.0"),
+    ("--randomize", "mass_factor=1.2:0.8", "--randomize: randomize['mass_factor'] must be a range (low, high)"),
+    ("--expert", "privileged", "--expert: invalid choice: 'privileged'"),
 ])
 def test_bad_arguments_are_clear_errors(flag, value, match, tiny_dataset, checkpoint, tmp_path, capsys):
     args = {"--dataset-root": tiny_dataset, "--policy-path": checkpoint, "--output-dir": tmp_path / "out", flag: value}

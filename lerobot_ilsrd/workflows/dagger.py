@@ -15,6 +15,12 @@ dataset both absolutely and relative to it).
 A segment's key names the policy rolled out, the settings that shape segments, the round, the
 rollout seed and the step, so labelling resumes through the recorder and a new policy adds new
 segments.
+
+The dataset's recording settings decide the rollouts' env and the labelling, except where
+``--expert`` (e.g. ``mpc_privileged``, the MPC planning on the true plant), ``--randomize``
+(per-episode plants) or ``--dart-sigma`` (executed-action noise, clean labels) replace them;
+each segment flies the plant of the rollout it continues (its ``info["plant"]``), and its
+metadata names its expert and plant.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +50,8 @@ ROUND_SEED_STRIDE = 1000  # round r rolls the policy out from seeds seed + 1000Â
 # What a rerun must share with the run in --output-dir (not --rounds, nor the process counts or
 # backend; the dataset is judged by `dataset_location`).
 RESUME_FLAGS = ("repo_id", "policy_path", "rollouts", "rollout_steps", "label_every", "segment_steps",
-                "train_steps", "batch_size", "eval_episodes", "eval_seed", "eval_steps", "seed", "device", "decay_lr")
+                "train_steps", "batch_size", "eval_episodes", "eval_seed", "eval_steps", "seed", "device", "decay_lr",
+                "expert", "randomize", "dart_sigma")
 
 
 def final_checkpoint(output_dir: Path) -> Path:
@@ -59,33 +67,47 @@ def dataset_location(dataset_root: Path, output_dir: Path) -> dict:
     return {"dataset_root": str(root), "dataset_from_output_dir": os.path.relpath(root, output_dir.resolve())}
 
 
+def labelling_settings(recorded, args: argparse.Namespace):
+    """The dataset's recording settings `recorded` with this run's ``--expert``, ``--randomize`` and
+    ``--dart-sigma``, those given: what the rollouts fly and the segments are labelled with."""
+    from ..dataset_tools import record as rec
+
+    given = {"expert": args.expert, "dart_sigma": args.dart_sigma,
+             "randomize": None if args.randomize is None else rec.parse_randomize(args.randomize)}
+    return replace(recorded, **{k: v for k, v in given.items() if v is not None})
+
+
 def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int,
-                   every: int) -> list[tuple[int, int, np.ndarray]]:
-    """(rollout seed, step, true state) every `every` steps along policy rollouts from `seeds`,
-    all stepped together as lerobot-eval's vector envs (terminal states of crashes and
-    divergences dropped)."""
+                   every: int) -> list[tuple[int, int, np.ndarray, dict]]:
+    """(rollout seed, step, true state, the rollout's plant) every `every` steps along policy
+    rollouts from `seeds`, all stepped together as lerobot-eval's vector envs (terminal states of
+    crashes and divergences dropped)."""
     from ..envs.rollout import rollout_batch
     from ..controllers.policy import PolicyController
 
     envs = [settings.make_env() for _ in seeds]
     trajs = rollout_batch(envs, PolicyController(checkpoint), [{"seed": s} for s in seeds], max_steps=steps)
     out = []
-    for seed, traj in zip(seeds, trajs):
+    for seed, traj, env in zip(seeds, trajs, envs):
         last = len(traj.states) - 1 if traj.status in ("crashed", "diverged") else None
-        out.extend((seed, t, traj.states[t]) for t in range(0, len(traj.states), every) if t != last)
+        out.extend((seed, t, traj.states[t], env.unwrapped.plant) for t in range(0, len(traj.states), every)
+                   if t != last)
     return out
 
 
-def segment_jobs(states: list[tuple[int, int, np.ndarray]], round_: int, policy_digest: str, args) -> list:
-    """The expert segments from visited states, keyed by the policy rolled out, the settings that
-    shape the segments, the round, the rollout seed and the step."""
+def segment_jobs(states: list[tuple[int, int, np.ndarray, dict]], round_: int, policy_digest: str, args,
+                 labelling: str | None = None) -> list:
+    """The expert segments from visited states, each on its rollout's plant, keyed by the policy
+    rolled out, the settings that shape the segments (with `labelling`, the digest of labelling
+    settings other than the dataset's), the round, the rollout seed and the step."""
     from ..dataset_tools.record import EpisodeJob
 
     shape = settings_digest({"rollout_steps": args.rollout_steps, "label_every": args.label_every,
-                             "segment_steps": args.segment_steps})[:6]
+                             "segment_steps": args.segment_steps, **({"labelling": labelling} if labelling else {})})[:6]
     return [EpisodeJob(f"dagger-r{round_:02d}-p{policy_digest[:8]}-{shape}-s{seed}-t{t:05d}",
                        seed=int(np.random.SeedSequence([seed, t]).generate_state(1)[0]),
-                       initial_state=tuple(state.tolist()), steps=args.segment_steps) for seed, t, state in states]
+                       initial_state=tuple(state.tolist()), steps=args.segment_steps, plant=plant)
+            for seed, t, state, plant in states]
 
 
 def validation_score(checkpoint: Path, first_seed: int, episodes: int, steps: int, out: Path) -> dict:
@@ -122,14 +144,14 @@ def complete(checkpoint: Path, digest: str) -> bool:
         and checkpoint_digest(checkpoint) == digest
 
 
-def train_round(r: int, checkpoint: Path, digest: str, settings, args) -> dict:
+def train_round(r: int, checkpoint: Path, digest: str, settings, args, labelling: str | None = None) -> dict:
     """Label the current policy's visited states (resumable through the recorder's keys) and
     fine-tune it into ``round_<r>``; returns the round's record (without evaluation)."""
     from ..dataset_tools import record as rec
 
     seeds = [args.seed + ROUND_SEED_STRIDE * r + i for i in range(args.rollouts)]
     jobs = segment_jobs(visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every),
-                        r, digest, args)
+                        r, digest, args, labelling)
     new = len({j.key for j in jobs} - rec.completed_keys(args.dataset_root))
     n = rec.run_jobs(args.repo_id, args.dataset_root, jobs, settings, args.workers,
                      max(1, len(jobs) // (2 * args.workers)), args.backend, args.ray_address)
@@ -150,7 +172,9 @@ def run(args: argparse.Namespace, state: dict) -> list[dict]:
     in `state` (dagger.json) that are finished and follow on from the current starting checkpoint."""
     from ..dataset_tools import record as rec
 
-    settings = rec.load_settings(args.dataset_root)
+    recorded = rec.load_settings(args.dataset_root)
+    settings = labelling_settings(recorded, args)
+    labelling = None if settings == recorded else settings.digest
     rounds = {e["round"]: e for e in state["rounds"]}
 
     def save() -> None:
@@ -176,7 +200,7 @@ def run(args: argparse.Namespace, state: dict) -> list[dict]:
         if entry is not None and entry["start"] == digest and complete(final, entry["digest"]):
             print(f"round {r}: done before, reusing {final}", flush=True)
         else:
-            entry = train_round(r, checkpoint, digest, settings, args)
+            entry = train_round(r, checkpoint, digest, settings, args, labelling)
             # Later rounds, if any, were trained from what this round was before.
             rounds = {k: e for k, e in rounds.items() if k < r} | {r: entry}
             save()
@@ -216,6 +240,8 @@ def resume_state(args: argparse.Namespace) -> tuple[dict | None, str | None]:
 
 
 def main(argv=None) -> None:
+    from ..dataset_tools import record as rec
+
     p = argparse.ArgumentParser(prog="ilsrd-dagger", description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset-root", type=Path, required=True, help="an ilsrd-record dataset (grown in place)")
     p.add_argument("--repo-id", default="local/spacecraft_docking_mpc")
@@ -241,8 +267,24 @@ def main(argv=None) -> None:
     p.add_argument("--decay-lr", type=float, default=None,
                    help="fine-tunes decay the learning rate along a cosine to this (ilsrd's scheduler_decay_lr); "
                         "default: the checkpoint's own schedule")
+    p.add_argument("--expert", choices=rec.EXPERTS, default=None,
+                   help="the labeller of the new segments: mpc (the MPC planning on the nominal model), mpc_privileged "
+                        "(the MPC planning on the segment's true plant), pd; default: the dataset's")
+    p.add_argument("--randomize", nargs="+", default=None, metavar="PRESET|KEY=LO:HI",
+                   help="roll out and label on per-episode plants drawn from these ranges (as ilsrd-record's "
+                        "--randomize; each segment flies its rollout's plant); default: the dataset's")
+    p.add_argument("--dart-sigma", type=float, default=None, metavar="FRACTION",
+                   help="DART while labelling: the EXECUTED action is the expert's plus Gaussian noise of std "
+                        "FRACTION Ã— the action bound, clipped to the bounds; the recorded label is the expert's "
+                        "clean action; default: the dataset's")
     args = p.parse_args(argv)
     parallel.check_arguments(p, args)
+    if args.dart_sigma is not None and not 0 <= args.dart_sigma <= 1:  # also refuses nan
+        p.error(f"--dart-sigma must be in [0, 1] (a fraction of the action bound), got {args.dart_sigma}")
+    try:
+        rec.parse_randomize(args.randomize or [])
+    except ValueError as e:
+        p.error(f"--randomize: {e}")
     for name in ("rounds", "rollouts", "rollout_steps", "label_every", "segment_steps", "train_steps",
                  "batch_size", "workers", "eval_steps"):
         if getattr(args, name) < 1:
@@ -262,6 +304,14 @@ def main(argv=None) -> None:
         p.error(str(e))
     if not (args.dataset_root / "meta" / "info.json").is_file():
         p.error(f"--dataset-root {args.dataset_root} is not a LeRobot dataset (no meta/info.json)")
+    try:
+        recorded = rec.load_settings(args.dataset_root)
+    except ValueError as e:
+        p.error(f"--dataset-root: {e}")
+    try:
+        labelling_settings(recorded, args).make_env().close()
+    except ValueError as e:  # e.g. a noise range over a dataset recorded with fixed noise
+        p.error(f"--expert/--randomize/--dart-sigma on this dataset's settings: {e}")
     if not (args.policy_path / "config.json").is_file() or not (args.policy_path / "model.safetensors").is_file():
         p.error(f"--policy-path {args.policy_path} is not a pretrained_model folder (no config.json/model.safetensors)")
     try:
