@@ -115,13 +115,13 @@ class FeedForward(nn.Module):
         b2 = _const(layer.linear2.bias)
         self.norm = _shifted_norm(norm, b2)
         self.activation = layer.activation
-        self.register_buffer("w1", _const(layer.linear1.weight).T.contiguous())
+        self.register_buffer("w1", _const(layer.linear1.weight))  # (out, in), as F.linear takes it
         self.register_buffer("b1", _const(layer.linear1.bias) - _const(layer.linear1.weight) @ b2)
         self.register_buffer("w2", _const(layer.linear2.weight).T.contiguous())
 
     def forward(self, x: Tensor) -> Tensor:
         """x: the output of `self.norm` → x + FFN, as the layer's x + FFN(x − b₂)."""
-        return x + self.activation(x @ self.w1 + self.b1) @ self.w2
+        return x + self.activation(F.linear(x, self.w1, self.b1)) @ self.w2
 
 
 def _ffn(layer, x: Tensor) -> Tensor:
@@ -156,12 +156,12 @@ class DecoderLayer(nn.Module):
         self.cross_attn = Attention(layer.multihead_attn, pos, memory_pos, attend)
         self.ffn = None if self.pre_norm else FeedForward(layer, layer.norm2)
         if identical_queries:
-            self.register_buffer("skip_vout", torch.eye(len(self.self_attn.b_vout)) + self.self_attn.w_vout)
+            self.register_buffer("skip_vout", (torch.eye(len(self.self_attn.b_vout)) + self.self_attn.w_vout).T.contiguous())
 
     def forward(self, x: Tensor, memory_k: Tensor, memory_v: Tensor) -> Tensor:
         ly = self.layer
         if self.identical and not self.pre_norm:  # x + (x W_vout + b) = x (I + W_vout) + b
-            x = y = ly.norm1(x @ self.skip_vout + self.self_attn.b_vout)
+            x = y = ly.norm1(F.linear(x, self.skip_vout, self.self_attn.b_vout))
         else:
             y = ly.norm1(x) if self.pre_norm else x
             x = x + (self.self_attn.of_identical_values(y) if self.identical else self.self_attn.self_attention(y))
@@ -224,13 +224,17 @@ class CompactNetwork(nn.Module):
         identical = config.decoder_target in ("anchored", "zero") and not paper
         self.decoder = nn.ModuleList(DecoderLayer(ly, None if paper else pos, memory_pos, identical and i == 0, attend)
                                      for i, ly in enumerate(model.decoder.layers))
-        # The head's bias as a shift of the decoder's last LayerNorm: δ with W_head δ = b_head (6 × d, rank 6).
-        w_head, b_head = _const(model.head.weight), _const(model.head.bias)
+        # The head's bias as a shift of the decoder's last LayerNorm: δ with W_head δ = b_head (6 × d, rank 6);
+        # with the asinh decode its gain g in the head too: sinh(clamp(u, −1, 1)·g) = sinh(clamp(u·g, −g, g)).
+        self.asinh = config.action_transform == "asinh"
+        gain = _const(policy.transform_gain) if self.asinh else torch.ones(dyn.ACTION_DIM)
+        w_head, b_head = _const(model.head.weight) * gain[:, None], _const(model.head.bias) * gain
         delta = torch.linalg.lstsq(w_head.double(), b_head.double()[:, None]).solution[:, 0].float()
         self.head_folded = bool(torch.allclose(w_head @ delta, b_head, rtol=1e-5, atol=1e-7))
         self.decoder_norm = _shifted_norm(model.decoder.norm, delta) if self.head_folded else model.decoder.norm
         self.register_buffer("w_head", w_head.T.contiguous())
         self.register_buffer("b_head", None if self.head_folded else b_head)
+        self.register_buffer("gain", gain)
         # Every decoder layer's cross-attention keys and values from one product with the memory.
         self.register_buffer("w_memory", torch.cat([ly.cross_attn.w_kv for ly in self.decoder], 1).contiguous())
         self.register_buffer("c_memory", torch.cat([ly.cross_attn.c_kv for ly in self.decoder], -1))
@@ -239,9 +243,6 @@ class CompactNetwork(nn.Module):
             self.register_buffer("learned_target", _const(model.learned_target)[:, 0][None])
         self.register_buffer("input_pos", pos[None] if paper else None)  # the paper's positions: once, at the input
         # Decode: the head's u → physical knots (asinh) → every step (one matrix) → the output's units.
-        self.asinh = config.action_transform == "asinh"
-        if self.asinh:
-            self.register_buffer("transform_gain", _const(policy.transform_gain))
         n = config.chunk_size
         self.register_buffer("interpolation", densify(torch.eye(n)[None], config.chunk_stride)[0])  # (horizon, n)
 
@@ -266,7 +267,7 @@ class CompactNetwork(nn.Module):
             return s
         e = self.error(x)
         e = torch.where(e[:, 6:7] < 0, e * self.flip, e)  # the q_e,w ≥ 0 hemisphere
-        return s + torch.tanh(e @ self.features) @ self.feature_weight
+        return torch.addmm(s, torch.tanh(e @ self.features), self.feature_weight)
 
     def forward(self, state: Tensor) -> Tensor:
         s = self.state_embedding(state)
@@ -287,6 +288,6 @@ class CompactNetwork(nn.Module):
             x = layer(x, *keys_values[2 * i:2 * i + 2])
         u = self.decoder_norm(x) @ self.w_head  # (B, n, 6)
         u = u if self.b_head is None else u + self.b_head
-        knots = torch.sinh(u.clamp(-1.0, 1.0) * self.transform_gain) if self.asinh else u
-        chunk = (self.interpolation @ knots) * self.out_scale + self.out_offset
+        knots = torch.sinh(torch.clamp(u, -self.gain, self.gain)) if self.asinh else u
+        chunk = torch.addcmul(self.out_offset, self.interpolation @ knots, self.out_scale)
         return torch.clamp(chunk, self.low, self.high) if self.bounded else chunk

@@ -311,7 +311,11 @@ class ILSRDPolicy(PreTrainedPolicy):
         if self.training:  # eval() walks every module: a fifth of a batched step's cost
             self.eval()
         state = batch[OBS_STATE]
-        return self._traced_dense_chunk()(state) if self._trace_enabled else self.dense_chunk(state)
+        if not self._trace_enabled:
+            return self.dense_chunk(state)
+        with torch.inference_mode():  # skips autograd's bookkeeping in every traced op: a tenth of the step
+            chunk = self._traced_dense_chunk()(state)
+        return chunk.clone()  # a normal tensor again, for the ensembler's in-place updates
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
