@@ -8,7 +8,7 @@ PYTHON312 ?= $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python
 export HF_HUB_OFFLINE ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: install test demo demo-seeds bench
+.PHONY: install test demo demo-robust demo-seeds bench
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "error: Python 3.12 not found (set PYTHON312=/path/to/python3.12)"; exit 1; }
@@ -24,6 +24,11 @@ test: install
 
 demo: install
 	$(PY) -m lerobot_ilsrd.workflows.demo
+
+# The robust recipe end to end: randomised plants, the privileged MPC labelling, DART noise.
+demo-robust: install
+	$(PY) -m lerobot_ilsrd.workflows.demo --output-dir outputs/demo-robust --randomize wide \
+		--expert mpc_privileged --dart-sigma 0.05
 
 # The demo once per training seed (1000, 2000, 3000), then outputs/demo_seeds/summary.md.
 demo-seeds: install

@@ -9,7 +9,7 @@ import sys
 
 from conftest import ENV
 
-TINY = ["--expert", "pd", "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
+TINY = ["--expert", "pd", "--randomize", "mild", "--dart-sigma", "0.05", "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
         "--coverage-steps", "10", "--ilsrd-steps", "2", "--bc-steps", "2", "--batch-size", "4", "--dagger-rounds", "1",
         "--dagger-rollouts", "1", "--label-every", "15", "--segment-steps", "5", "--dagger-train-steps", "2",
         "--validation-episodes", "1", "--test-episodes", "1", "--workers", "1", "--num-workers", "0"]
@@ -35,6 +35,8 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
     rounds = json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]
     assert [r["round"] for r in rounds] == [0, 1] and (out / "benchmark" / "fig_heldout.png").is_file()
     assert json.loads((out / "lerobot_eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+    recording = json.loads((out / "dataset" / "meta" / "ilsrd_recording.json").read_text())  # the robust flags arrived
+    assert recording["randomize"] and recording["dart_sigma"] == 0.05
 
     again = demo(out)  # finished stages are skipped
     assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 6

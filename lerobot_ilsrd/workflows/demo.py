@@ -11,6 +11,10 @@
 6. report: ``<output-dir>/report.md`` (stage wall times, docking rate per DAgger round, test
    rates with both readings of "docked", the table in the paper's layout, the error figure).
 
+The robust recipe (`make demo-robust`: `--randomize`, `--expert mpc_privileged`, `--dart-sigma`)
+records and labels on per-episode randomised plants, with the MPC planning on each episode's true
+plant and DART noise on the executed actions; its evaluation stages are the nominal ones.
+
 Seeds (see `dataset_tools.seeds`): recording, coverage, DAgger rollouts, validation (DAgger's
 per-round score) and test (the reported numbers) ranges are disjoint. Every stage's output is
 progress-logged to the console and to ``<output-dir>/<stage>.log``. Interrupted, the demo
@@ -148,7 +152,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
-    p.add_argument("--expert", choices=EXPERTS, default="mpc")
+    p.add_argument("--expert", choices=EXPERTS, default="mpc", help="the labeller, recording and DAgger (ilsrd-record)")
+    p.add_argument("--randomize", nargs="+", default=None, metavar="PRESET|KEY=LO:HI",
+                   help="record and roll out DAgger on per-episode plants drawn from these ranges (ilsrd-record)")
+    p.add_argument("--dart-sigma", type=float, default=0.0, metavar="FRACTION",
+                   help="DART noise on the expert's executed actions, recording and DAgger (ilsrd-record)")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -183,6 +191,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0 <= args.target_coverage <= 1:  # also refuses nan
         p.error(f"--target-coverage must be in [0, 1], got {args.target_coverage}")
+    if not 0 <= args.dart_sigma < math.inf:  # also refuses nan
+        p.error(f"--dart-sigma must be finite and >= 0, got {args.dart_sigma}")
     if not (math.isfinite(args.dagger_decay_lr) and args.dagger_decay_lr >= 0):
         p.error(f"--dagger-decay-lr must be finite and >= 0, got {args.dagger_decay_lr}")
     if args.batch_size is not None and args.batch_size < 1:
@@ -200,15 +210,19 @@ def main(argv=None) -> None:
     out = args.output_dir
     out.mkdir(parents=True, exist_ok=True)
     settings = {k: v for k, v in vars(args).items() if k != "output_dir"}
+    for name, default in (("randomize", None), ("dart_sigma", 0.0)):  # absent at their defaults: older runs resume
+        if settings[name] == default:
+            del settings[name]
     stages = Stages(out, settings)
     dataset = out / "dataset"
     steps = args.episode_steps
+    robust = [*(["--randomize", *args.randomize] if args.randomize else []), "--dart-sigma", args.dart_sigma]
 
     stages.run("record", command(
         "ilsrd-record", "--repo-id", REPO_ID, "--root", dataset, "--num-episodes", args.episodes,
         "--coverage-episodes", args.coverage_episodes, "--episode-steps", steps, "--coverage-steps",
         args.coverage_steps, "--target-coverage", args.target_coverage, "--workers", args.workers, "--expert", args.expert,
-        *(["--resume"] if dataset.exists() else [])))
+        *robust, *(["--resume"] if dataset.exists() else [])))
     # Vanilla BC is the paper's plain baseline: it learns from the demonstrations only, so it
     # trains before DAgger grows the dataset.
     stages.run("train_ilsrd", train_command("ilsrd_cpu", args.ilsrd_steps, dataset, out / "train_ilsrd", args),
@@ -221,7 +235,7 @@ def main(argv=None) -> None:
         "--rollouts", args.dagger_rollouts, "--rollout-steps", steps, "--label-every", args.label_every,
         "--segment-steps", args.segment_steps, "--train-steps", args.dagger_train_steps,
         "--batch-size", args.batch_size or 64, "--eval-episodes", args.validation_episodes, "--eval-steps", steps,
-        "--decay-lr", args.dagger_decay_lr,
+        "--decay-lr", args.dagger_decay_lr, "--expert", args.expert, *robust,
         "--workers", args.workers, "--num-workers", args.num_workers))
     ilsrd, bc = final_checkpoint(out / "dagger"), out / "train_vanilla_bc" / FINAL_CHECKPOINT
     stages.run("lerobot_eval", command(
