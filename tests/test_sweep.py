@@ -56,3 +56,16 @@ def test_tiny_sweep_writes_tables_and_figures_shares_the_nominal_level_and_resum
 def test_bad_arguments_are_named(args, message, tmp_path):
     proc = subprocess.run([BIN / "ilsrd-sweep", *args, "--output-dir", str(tmp_path)], capture_output=True, text=True)
     assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+
+
+def test_wide_levels_and_the_oracle_mpc_flies_each_levels_true_plant(tmp_path):
+    args = sweep.parse_args(["--controllers", "mpc_privileged", "--wide", "--levels", "noise=0,30"])
+    assert args.sweep_defs["mass"].levels == sweep.WIDE_LEVELS["mass"] and args.sweep_defs["noise"].levels == (0, 30)
+    assert min(args.sweep_defs["thrust_gain"].levels) == 0.4 and max(args.sweep_defs["misalignment"].levels) == 60
+    out = tmp_path / "sweep"
+    sweep.main(["--controllers", "mpc,mpc_privileged", "--sweeps", "mass", "--levels", "mass=1,2", "--episodes", "1",
+                "--episode-steps", "20", "--output-dir", str(out)])
+    summary = json.loads((out / "sweep.json").read_text())["summaries"]["mass"]
+    assert set(summary) == {"MPC", "MPC (true plant)"}
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(rows) == 4  # two controllers × two levels × one episode

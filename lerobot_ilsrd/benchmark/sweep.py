@@ -8,7 +8,8 @@ disturbance at a time, closed loop through the physics (the paper's Table 3, wid
 | ``thrust_gain`` | g | ``thrust_gain`` = g on every axis |
 | ``misalignment`` | degrees | ``thrust_misalignment_deg``: thrusters turned about body (1, 1, 1)/√3 |
 
-The controllers know only the nominal model. Every level runs the same held-out episodes (test
+The controllers know only the nominal model, except ``mpc_privileged`` (the oracle: the MPC
+planning on each level's true plant). ``--wide`` widens the levels to where the nominal MPC degrades. Every level runs the same held-out episodes (test
 seeds by default; paired across levels and controllers). Writes into ``--output-dir``:
 ``sweep.md`` (a table per sweep), ``sweep.json`` (the summaries), ``fig_<sweep>.png`` (docked
 rate with its 95 % interval and ATTP against the level, one line per controller), and the
@@ -61,6 +62,13 @@ SWEEPS = {
     "misalignment": Sweep("thruster misalignment (deg, body axis (1,1,1)/√3)", (0.0, 5.0, 10.0, 20.0, 30.0), 0.0,
                           lambda deg: {"thrust_misalignment_deg": deg}),
 }
+
+
+# `--wide`: out to where the nominal MPC degrades (issue 21): mass and inertia 0.5-2, thrust gain
+# down to 0.4, misalignment to 60°; the noise sweep already reaches 30×.
+WIDE_LEVELS = {"noise": (0.0, 1.0, 3.0, 10.0, 30.0), "mass": (0.5, 0.7, 0.85, 1.0, 1.15, 1.3, 1.5, 2.0),
+               "thrust_gain": (0.4, 0.55, 0.7, 0.85, 1.0, 1.15, 1.3),
+               "misalignment": (0.0, 5.0, 10.0, 20.0, 30.0, 45.0, 60.0)}
 
 
 def point_summary(rows: list[dict]) -> dict:
@@ -146,6 +154,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--levels", action="append", default=[], metavar="SWEEP=V1,V2,...",
                    help="replace a sweep's levels (defaults: " + "; ".join(
                        f"{n} {','.join(f'{v:g}' for v in s.levels)}" for n, s in SWEEPS.items()) + ")")
+    p.add_argument("--wide", action="store_true",
+                   help="the widened levels (" + "; ".join(f"{n} {','.join(f'{v:g}' for v in v_)}"
+                                                            for n, v_ in WIDE_LEVELS.items()) + "); --levels still wins")
     p.add_argument("--episodes", type=int, default=20, help="held-out episodes per level and controller")
     p.add_argument("--seed", type=int, default=HELDOUT_SEED, help="first seed (test range; validation for choices)")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -159,7 +170,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     try:
-        levels = parse_levels(args.levels)
+        levels = {**(WIDE_LEVELS if args.wide else {}), **parse_levels(args.levels)}
         seeds.check("validation" if seeds.role_of(args.seed) == "validation" else "test", args.seed, args.episodes)
     except ValueError as e:
         p.error(str(e))
