@@ -69,6 +69,9 @@ def unsupported(policy_path: Path, config) -> str | None:
             return f"{policy_path / name}: rename_map {renames} (the graph takes {OBS_STATE} as it is)"
     if config.type != "ilsrd":
         return None
+    if config.history_steps:
+        return (f"history_steps={config.history_steps}: the policy conditions on its last observations and actions, "
+                "which the stateless graph does not keep; only history_steps=0 exports")
     if config.prediction != "action":
         return (f"prediction={config.prediction!r}: the inverse-dynamics servo acts on the aggregated state "
                 "inside select_action; only prediction='action' exports")

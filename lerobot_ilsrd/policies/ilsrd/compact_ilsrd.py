@@ -180,11 +180,14 @@ class CompactNetwork(nn.Module):
     states (B, 13) → dense chunk (B, horizon, 6) of normalised actions. With `normalize` (physical
     → normalised state, per channel affine) it takes physical states instead, with `unnormalize`
     (normalised → output action, per channel affine) it returns those units, and with `bounds`
-    (low, high) it clamps them. `attend` computes the attention (`scaled_attention`'s signature)."""
+    (low, high) it clamps them. `attend` computes the attention (`scaled_attention`'s signature).
+    A policy with `history_steps` > 0 is refused: its input is more than the state."""
 
     def __init__(self, policy, normalize=None, unnormalize=None, bounds=None, attend=scaled_attention):
         super().__init__()
         config, model = policy.config, policy.model
+        if config.history_steps:
+            raise ValueError(f"CompactNetwork takes the state alone: history_steps must be 0, got {config.history_steps}")
         # normalised state = a ⊙ x + b; the policy's physical state = p ⊙ x + c.
         a, b = _affine(normalize, dyn.STATE_DIM) if normalize else (torch.ones(dyn.STATE_DIM), torch.zeros(dyn.STATE_DIM))
         p, c = _affine(lambda x: policy._unnorm_state(x * a + b), dyn.STATE_DIM)

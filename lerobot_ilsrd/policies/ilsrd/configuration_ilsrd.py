@@ -69,6 +69,14 @@ class ILSRDConfig(PreTrainedConfig):
         (and the auxiliary head, aux_state_loss_weight > 0) eq. 8: λ_r·MSE(r) + λ_v·MSE(v) +
         λ_q·α(q, q̂)² + λ_ω·MSE(ω), on normalised (α replaced by MSE) and physical values,
         combined by normalized_state_loss_weight and physical_loss_weight; kl_weight λ_KL.
+    History: history_steps k conditions the policy on the last k steps (k = 0: none, the paper):
+        their normalised states relative to the current one and the actions commanded at them
+        (the dataset's action column, i.e. the expert's label, in training; the policy's own
+        clipped output in closed loop), served by LeRobot as delta indices −k … −1 of
+        `observation.state` and `action`; steps before the episode's start are padded (see
+        `ILSRDPolicy.history_input`). ACT's `n_obs_steps` stays 1. With execution noise
+        (`ilsrd-record --dart-sigma`) the recorded states moved under the noisy executed actions,
+        not the labels the history holds.
     State embedding: multiscale_features adds saturating features of the error to the docking
         target at feature_scale_factors × the docking tolerances (see `StateEncoder`).
     Optimiser: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm);
@@ -79,6 +87,7 @@ class ILSRDConfig(PreTrainedConfig):
     """
 
     n_obs_steps: int = 1
+    history_steps: int = 0
     chunk_size: int = 20
     chunk_stride: int = 5
     n_action_steps: int | None = None
@@ -158,6 +167,7 @@ class ILSRDConfig(PreTrainedConfig):
                      "latent_dim", "n_vae_encoder_layers"):
             checks.integer(name, getattr(self, name), minimum=1)
         checks.integer("n_encoder_layers", self.n_encoder_layers, minimum=0)
+        checks.integer("history_steps", self.history_steps, minimum=0)
         for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "pre_norm", "use_vae"):
             checks.boolean(name, getattr(self, name))
         if self.dim_model % self.n_heads:
@@ -231,14 +241,18 @@ class ILSRDConfig(PreTrainedConfig):
 
     @property
     def observation_delta_indices(self) -> list[int] | None:
-        """Current state plus the future states at the knots when state targets are learned."""
-        if not self.uses_future_states:
+        """The k past states (−k … −1, with history_steps k), the current state (0) and, when
+        state targets are learned, the future states at the knots; None (the current state
+        alone) when there are neither."""
+        if not (self.history_steps or self.uses_future_states):
             return None
-        return [0] + [self.chunk_stride * (i + 1) for i in range(self.chunk_size)]
+        future = [self.chunk_stride * (i + 1) for i in range(self.chunk_size)] if self.uses_future_states else []
+        return list(range(-self.history_steps, 1)) + future
 
     @property
     def action_delta_indices(self) -> list[int]:
-        return [self.chunk_stride * i for i in range(self.chunk_size)]
+        """The k past actions (−k … −1, with history_steps k), then the chunk's targets at the knots."""
+        return list(range(-self.history_steps, 0)) + [self.chunk_stride * i for i in range(self.chunk_size)]
 
     @property
     def reward_delta_indices(self) -> None:

@@ -5,6 +5,12 @@ over [ψ_s(s), ψ_a(a₁), …, ψ_a(aₙ)] + P_VAE gives μ and log σ² from t
 reparameterised in training and 0 at inference. Decoder memory M = [φ_z(z), ψ_s(s_t)] (through
 `n_encoder_layers` of ACT's encoder); queries are the decoder target (ADT: ψ_s(s_t) repeated)
 with P_ADT (in every layer, as ACT, or once at the input, as the paper: `positional_embedding`). The predicted knots are interpolated to a dense chunk and aggregated over time.
+
+History (`history_steps` k > 0): M gets a third token η_h(h), a linear embedding of the
+flattened history h (B, k, 20) of `ILSRDPolicy.history_input` (with "act" positions its own
+learned memory position); the CVAE encoder is unchanged. Training takes h from LeRobot's delta
+indices −k … −1, `select_action` rebuilds it from the observations it saw and the actions it
+output since `reset()`, padded alike before the episode's first step.
 """
 
 from __future__ import annotations
@@ -27,6 +33,9 @@ from torch import Tensor, nn
 from .configuration_ilsrd import ILSRDConfig
 from ..common import require_dataset_stats
 from ...envs import dynamics as dyn
+
+HISTORY = "history"  # predict_action_chunk's batch key of the history input (select_action adds it)
+HISTORY_FEATURES = dyn.STATE_DIM + dyn.ACTION_DIM + 1  # per past step: state − current state, action, pad flag
 
 
 class StateEncoder(nn.Module):
@@ -78,10 +87,12 @@ class ILSRD(nn.Module):
             self.latent_out = nn.Linear(d, 2 * config.latent_dim)
             self.register_buffer("vae_pos", create_sinusoidal_pos_embedding(n + 1, d).unsqueeze(1))
         self.latent_proj = nn.Linear(config.latent_dim, d)  # φ_z
+        k = config.history_steps
+        self.history_proj = nn.Linear(k * HISTORY_FEATURES, d) if k else None  # η_h
         self.encoder = ACTEncoder(config)
         self.paper_positions = config.positional_embedding == "paper"
         if not self.paper_positions:
-            self.memory_pos = nn.Embedding(2, d)
+            self.memory_pos = nn.Embedding(2 + (k > 0), d)
         self.decoder = ACTDecoder(config)
         self.decoder_pos = nn.Embedding(n, d)  # P_ADT
         if config.decoder_target == "learnable":
@@ -102,12 +113,16 @@ class ILSRD(nn.Module):
         return state_embed.new_zeros(n, b, d)
 
     def forward(self, state: Tensor, state_phys: Tensor, target: Tensor | None = None,
-                target_is_pad: Tensor | None = None):
+                target_is_pad: Tensor | None = None, history: Tensor | None = None):
         """state (B, 13) normalised and state_phys the same in physical units; target
-        (B, n, out_dim) and its pad mask (B, n) in training.
+        (B, n, out_dim) and its pad mask (B, n) in training; history (B, k, 20) with
+        history_steps k > 0 (`ILSRDPolicy.history_input`).
 
         Returns the chunk (B, n, out_dim), the auxiliary state chunk (or None) and (μ, log σ²)
         (None when z = 0)."""
+        if (history is None) != (self.history_proj is None):
+            raise ValueError(f"ilsrd: history_steps={self.config.history_steps} but "
+                             f"{'no' if history is None else 'a'} history input")
         b = state.shape[0]
         s = self.state_encoder(state, state_phys)
         mu = log_var = None
@@ -124,7 +139,10 @@ class ILSRD(nn.Module):
             queries, query_pos, memory_pos = queries + query_pos, None, None
         else:
             memory_pos = self.memory_pos.weight.unsqueeze(1)
-        memory = self.encoder(torch.stack([self.latent_proj(z), s]), pos_embed=memory_pos)
+        tokens = [self.latent_proj(z), s]
+        if history is not None:
+            tokens.append(self.history_proj(history.flatten(1)))
+        memory = self.encoder(torch.stack(tokens), pos_embed=memory_pos)
         out = self.decoder(queries, memory, decoder_pos_embed=query_pos, encoder_pos_embed=memory_pos).transpose(0, 1)
         aux = self.aux_state_head(out) if self.aux_state_head is not None else None
         return self.head(out), aux, (mu, log_var)
@@ -137,8 +155,8 @@ class _DenseChunk(nn.Module):
         super().__init__()
         self.policy = policy
 
-    def forward(self, state: Tensor) -> Tensor:
-        return self.policy.dense_chunk(state)
+    def forward(self, state: Tensor, history: Tensor | None = None) -> Tensor:
+        return self.policy.dense_chunk(state, history)
 
 
 def densify(knots: Tensor, stride: int, start: Tensor | None = None) -> Tensor:
@@ -187,6 +205,8 @@ class ILSRDPolicy(PreTrainedPolicy):
         if "dataset_stats" in kwargs:
             self.set_stats(require_dataset_stats(kwargs["dataset_stats"], "ilsrd"))
         self.register_buffer("action_limit", torch.tensor(config.action_high, dtype=torch.float32))
+        bounds = torch.tensor([config.action_low, config.action_high], dtype=torch.float32)
+        self.register_buffer("action_bounds", bounds, persistent=False)  # (low, high), the postprocessor's clip
         scale = torch.tensor(config.action_transform_scale, dtype=torch.float32)
         self.register_buffer("transform_scale", scale, persistent=False)
         self.register_buffer("transform_gain", torch.asinh(self.action_limit / scale), persistent=False)
@@ -218,10 +238,11 @@ class ILSRDPolicy(PreTrainedPolicy):
         return self.parameters()
 
     def reset(self):
-        """Clear the aggregation history (call at every env reset)."""
+        """Clear the aggregation and the observation/action history (call at every env reset)."""
         if self.ensembler is not None:
             self.ensembler.reset()
         self._queue = deque([], maxlen=self.config.n_action_steps)
+        self._history = deque([], maxlen=self.config.history_steps)  # (state, action) pairs, normalised
         self._step = 0
 
     # ------------------------------------------------------------------ units
@@ -264,12 +285,34 @@ class ILSRDPolicy(PreTrainedPolicy):
         torque = (next_state[..., 10:13] - w) / dt @ self.inertia.T + gyro
         return torch.cat([thrust, torque], dim=-1).clamp(-self.action_limit, self.action_limit)
 
+    # ------------------------------------------------------------------ history
+    def history_input(self, states: Tensor, actions: Tensor, is_pad: Tensor, state: Tensor) -> Tensor:
+        """The network's history input (B, k, 20) from the k past steps' normalised states
+        (B, k, 13) and actions (B, k, 6), oldest first, their pad flags (B, k; True before the
+        episode's first step) and the current normalised state (B, 13): per step the state minus
+        the current one, the action and the flag as 1.0, a pad's state and action entries 0 (so
+        whatever fills them, LeRobot's copy of the first frame or nothing, is not seen)."""
+        valid = ~is_pad.unsqueeze(-1)
+        return torch.cat([torch.where(valid, states - state.unsqueeze(1), 0.0), torch.where(valid, actions, 0.0),
+                          is_pad.unsqueeze(-1).to(states.dtype)], dim=-1)
+
+    def _closed_loop_history(self, state: Tensor) -> Tensor:
+        """`history_input` at the current normalised state (B, 13) from the (state, action) pairs
+        of the last k select_action calls since reset(); missing steps are pads."""
+        k, n, b = self.config.history_steps, len(self._history), state.shape[0]
+        states, actions = state.new_zeros(b, k, dyn.STATE_DIM), state.new_zeros(b, k, dyn.ACTION_DIM)
+        if n:
+            past_states, past_actions = zip(*self._history)
+            states[:, k - n:], actions[:, k - n:] = torch.stack(past_states, 1), torch.stack(past_actions, 1)
+        is_pad = (torch.arange(k, device=state.device) < k - n).expand(b, k)
+        return self.history_input(states, actions, is_pad, state)
+
     # ------------------------------------------------------------------ inference
-    def dense_chunk(self, state: Tensor) -> Tensor:
+    def dense_chunk(self, state: Tensor, history: Tensor | None = None) -> Tensor:
         """Dense chunk (B, horizon, D) of normalised actions (or states, for state targets) from
-        the normalised state (B, 13), z = 0: the function `predict_action_chunk` evaluates and
-        `ilsrd-export` exports."""
-        chunk = self.model(state, self._unnorm_state(state))[0]
+        the normalised state (B, 13) and, with history_steps > 0, the history input (B, k, 20),
+        z = 0: the function `predict_action_chunk` evaluates and `ilsrd-export` exports."""
+        chunk = self.model(state, self._unnorm_state(state), history=history)[0]
         if self.config.prediction == "state":
             return densify(chunk, self.config.chunk_stride, start=state)
         return densify(self._decode_action(chunk), self.config.chunk_stride)
@@ -286,10 +329,11 @@ class ILSRDPolicy(PreTrainedPolicy):
     def trace_inference(self, enabled: bool = True) -> None:
         """Evaluate `dense_chunk` in predict_action_chunk through a frozen TorchScript trace of its
         rewrite for fewer operations (`compact_ilsrd.CompactNetwork`; `dense_chunk` itself for
-        state targets), made on first use from the weights of then, at any batch size, and made
-        again after train(), a move or load_state_dict: the same function without the Python
-        dispatch of ~40 module calls, which is most of a batch-1 step on CPU. Off by default, as
-        forward hooks inside the network see no traced call; `PolicyController` turns it on."""
+        state targets or a history), made on first use from the weights of then, at any batch
+        size, and made again after train(), a move or load_state_dict: the same function without
+        the Python dispatch of ~40 module calls, which is most of a batch-1 step on CPU. Off by
+        default, as forward hooks inside the network see no traced call; `PolicyController`
+        turns it on."""
         self._trace_enabled = enabled
         self._traced.clear()
 
@@ -297,33 +341,44 @@ class ILSRDPolicy(PreTrainedPolicy):
         if "dense_chunk" not in self._traced:
             from .compact_ilsrd import CompactNetwork  # it imports `densify` from here
 
-            network = CompactNetwork(self) if self.config.prediction == "action" else _DenseChunk(self)
+            k = self.config.history_steps
+            compact = self.config.prediction == "action" and not k
+            network = CompactNetwork(self) if compact else _DenseChunk(self)
+            inputs = (self.state_mean.new_zeros(2, dyn.STATE_DIM),)
+            if k:
+                inputs += (self.state_mean.new_zeros(2, k, HISTORY_FEATURES),)
             with warnings.catch_warnings():  # shape reads inside torch's attention, constant here
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
-                traced = torch.jit.trace(network.eval(), self.state_mean.new_zeros(2, dyn.STATE_DIM), check_trace=False)
+                traced = torch.jit.trace(network.eval(), inputs, check_trace=False)
             self._traced["dense_chunk"] = torch.jit.freeze(traced)
         return self._traced["dense_chunk"]
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """`dense_chunk` of the batch's normalised state (B, 13) → (B, horizon, D), traced if
-        `trace_inference` is on."""
+        """`dense_chunk` of the batch's normalised state (B, 13) and, with history_steps > 0, its
+        history input under `HISTORY` (B, k, 20) → (B, horizon, D), traced if `trace_inference`
+        is on."""
         if self.training:  # eval() walks every module: a fifth of a batched step's cost
             self.eval()
-        state = batch[OBS_STATE]
+        inputs = (batch[OBS_STATE], batch[HISTORY]) if self.config.history_steps else (batch[OBS_STATE],)
         if not self._trace_enabled:
-            return self.dense_chunk(state)
+            return self.dense_chunk(*inputs)
         with torch.inference_mode():  # skips autograd's bookkeeping in every traced op: a tenth of the step
-            chunk = self._traced_dense_chunk()(state)
+            chunk = self._traced_dense_chunk()(*inputs)
         return chunk.clone()  # a normal tensor again, for the ensembler's in-place updates
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Normalised action (B, 6) for the current step (de-normalised and clipped by the
-        post-processor)."""
+        post-processor). With history_steps > 0 it conditions on the last k steps since reset()
+        and keeps this step's normalised state and action, clipped to the actuator limits (as
+        the dataset's action column, the expert's label, is clipped: `ilsrd-record`); the
+        commanded action, not the one applied after a safety filter or execution noise."""
         if self.training:  # eval() walks every module: a fifth of a batched step's cost
             self.eval()
         self._step += 1
+        if self.config.history_steps:
+            batch = {**batch, HISTORY: self._closed_loop_history(batch[OBS_STATE])}
         if self.ensembler is not None:
             x = self.ensembler.update(self.predict_action_chunk(batch))
             if not self.config.aggregation_renormalize:  # the paper's formula read literally
@@ -335,36 +390,46 @@ class ILSRDPolicy(PreTrainedPolicy):
             x = self._queue.popleft()
         if self.config.prediction == "state":
             state = self._unnorm_state(batch[OBS_STATE])
-            return self._norm_action(self.servo(state, self._unnorm_state(x)))
+            x = self._norm_action(self.servo(state, self._unnorm_state(x)))
+        if self.config.history_steps:
+            low, high = self._norm_action(self.action_bounds)
+            self._history.append((batch[OBS_STATE], torch.clamp(x, low, high)))
         return x
 
     # ------------------------------------------------------------------ training
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        cfg = self.config
-        states = batch[OBS_STATE]
-        if cfg.uses_future_states:
-            state, future = states[:, 0], states[:, 1:]
-            future_pad = batch[f"{OBS_STATE}_is_pad"][:, 1:]
-        else:
+        """The batch as LeRobot serves it at `observation_delta_indices` and `action_delta_indices`:
+        the first history_steps k entries of `observation.state` and `action` are the history
+        (padded where `observation.state_is_pad` is, as `action_is_pad`: the same frames), the
+        rest the current state, future states and targets."""
+        cfg, k = self.config, self.config.history_steps
+        states, history = batch[OBS_STATE], None
+        actions, action_pad = batch[ACTION][:, k:], batch["action_is_pad"][:, k:]
+        if cfg.observation_delta_indices is None:
             state, future, future_pad = states, None, None
+        else:
+            state_pad = batch[f"{OBS_STATE}_is_pad"]
+            state, future, future_pad = states[:, k], states[:, k + 1:], state_pad[:, k + 1:]
+            if k:
+                history = self.history_input(states[:, :k], batch[ACTION][:, :k], state_pad[:, :k], state)
         if cfg.prediction == "state":
             target, target_pad = future, future_pad
         else:
-            target, target_pad = self._encode_action(batch[ACTION]), batch["action_is_pad"]
-        pred, aux, (mu, log_var) = self.model(state, self._unnorm_state(state), target, target_pad)
+            target, target_pad = self._encode_action(actions), action_pad
+        pred, aux, (mu, log_var) = self.model(state, self._unnorm_state(state), target, target_pad, history=history)
 
         valid = (~target_pad).float()
         info = {}
         if cfg.prediction == "state":
             per_sample = self._state_loss(pred, future, valid, info, "state")
         else:
-            per_sample = self._action_loss(pred, target, batch[ACTION], valid, info)
+            per_sample = self._action_loss(pred, target, actions, valid, info)
             if aux is not None:
                 per_sample = per_sample + cfg.aux_state_loss_weight * self._state_loss(
                     aux, future, (~future_pad).float(), info, "aux_state")
         if cfg.effort_weight > 0:
-            effort = (self._unnorm_action(batch[ACTION]).abs() / self.action_limit).mean(-1)
-            action_valid = (~batch["action_is_pad"]).float()
+            effort = (self._unnorm_action(actions).abs() / self.action_limit).mean(-1)
+            action_valid = (~action_pad).float()
             effort = (effort * action_valid).sum(1) / action_valid.sum(1).clamp_min(1)
             per_sample = per_sample * (1.0 + cfg.effort_weight * effort)
         if mu is not None:

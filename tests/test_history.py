@@ -1,0 +1,166 @@
+"""ilsrd's history (`history_steps`): LeRobot's delta indices, the same network input in training
+and in closed loop, history_steps=0 unchanged, the real lerobot-train, and export refused."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import default_collate
+
+import lerobot_ilsrd  # noqa: F401
+from lerobot_ilsrd.controllers.policy import PolicyController
+from lerobot_ilsrd.envs.checks import ConfigFieldError
+from lerobot_ilsrd.envs.rollout import rollout
+from lerobot_ilsrd.policies.ilsrd.compact_ilsrd import CompactNetwork
+from lerobot_ilsrd.policies.ilsrd.modeling_ilsrd import ILSRDPolicy
+from lerobot_ilsrd.policies.ilsrd.processor_ilsrd import make_ilsrd_pre_post_processors
+
+from conftest import BIN, REPO, run
+from test_export import cli, error_line
+from test_policy import STATS, batch_for, config
+
+K = 3
+
+
+def record_history(policy) -> list:
+    """The history input of every call of the network, in order."""
+    seen = []
+    policy.model.register_forward_pre_hook(lambda m, args, kwargs: seen.append(kwargs["history"]), with_kwargs=True)
+    return seen
+
+
+@pytest.mark.parametrize("kwargs, observations", [
+    ({}, None), ({"aux_state_loss_weight": 0.5}, [0, 2, 4, 6, 8, 10, 12, 14, 16]),
+    ({"history_steps": 2}, [-2, -1, 0]),
+    ({"history_steps": 2, "prediction": "state"}, [-2, -1, 0, 2, 4, 6, 8, 10, 12, 14, 16])])
+def test_history_steps_prepend_the_past_to_the_delta_indices(kwargs, observations):
+    cfg = config(**kwargs)
+    assert cfg.observation_delta_indices == observations
+    assert cfg.action_delta_indices == [-2, -1] * ("history_steps" in kwargs) + [0, 2, 4, 6, 8, 10, 12, 14]
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True, "2"])
+def test_a_bad_history_steps_is_refused_naming_the_field(value):
+    with pytest.raises(ConfigFieldError, match="history_steps must be an integer >= 0"):
+        config(history_steps=value)
+
+
+def test_without_history_the_policy_is_the_one_before_history_and_old_checkpoints_load(tmp_path):
+    """Values of a seeded history_steps=0 policy as the code before `history_steps` gave them
+    (the same parameters, loss and chunk), and a checkpoint whose config predates the field."""
+    torch.manual_seed(0)
+    cfg = config(aux_state_loss_weight=0.5)
+    policy = ILSRDPolicy(cfg, dataset_stats=STATS)
+    state = policy.state_dict()
+    assert (len(state), sum(v.numel() for v in state.values())) == (86, 49535) and policy.model.history_proj is None
+    assert sum(p.double().sum().item() for p in policy.parameters()) == pytest.approx(370.2091457126653, rel=1e-9)
+    policy.train()
+    torch.manual_seed(1)
+    assert policy.forward(batch_for(cfg))[0].item() == pytest.approx(85.86084747314453, rel=1e-5)
+    policy.eval()
+    with torch.no_grad():
+        chunk = policy.dense_chunk(torch.linspace(-1, 1, 13)[None])[0, ::5]
+    np.testing.assert_allclose(chunk[:2, :3], [[-0.19551904, -0.02842308, 0.17052761],
+                                               [-0.20682199, -0.03821324, 0.16755138]], rtol=1e-5)
+    policy.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    del saved["history_steps"]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    loaded = ILSRDPolicy.from_pretrained(tmp_path)
+    assert loaded.config.history_steps == 0
+    s = torch.randn(3, 13)
+    assert torch.equal(loaded.dense_chunk(s), policy.dense_chunk(s))
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"aux_state_loss_weight": 0.5}])
+def test_training_and_closed_loop_give_the_network_the_same_history(tiny_dataset, kwargs):
+    """The key oracle: the second episode's first frames as lerobot-train's batches (LeRobot's
+    dataset at the policy's delta timestamps, preprocessed) and the same episode fed step by step
+    to select_action, with the dataset's actions in place of the policy's: the network sees
+    equal history inputs, pads before the episode's first step included."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    cfg = config(history_steps=K, temporal_aggregation=False, n_action_steps=1, **kwargs)
+    meta = LeRobotDatasetMetadata(REPO, root=tiny_dataset)
+    ds = LeRobotDataset(REPO, root=tiny_dataset, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    policy = ILSRDPolicy(cfg, dataset_stats=meta.stats)
+    pre, _ = make_ilsrd_pre_post_processors(cfg, dataset_stats=meta.stats)
+    start, steps = meta.episodes[1]["dataset_from_index"], K + 3
+    items = [ds[start + t] for t in range(steps)]
+    batches = [pre(default_collate([item])) for item in items]
+    seen = record_history(policy)
+    policy.train()
+    for batch in batches:
+        policy.forward(batch)
+    assert all(torch.equal(b["observation.state_is_pad"][0, :K], torch.arange(K) < K - t) for t, b in enumerate(batches))
+
+    policy.eval()
+    step, network = iter(batches), policy.predict_action_chunk
+
+    def the_datasets_action(batch):  # the network runs; the action executed is the dataset's
+        network(batch)
+        return next(step)["action"][:, K:K + 1]
+
+    policy.predict_action_chunk = the_datasets_action
+    policy.reset()
+    for item in items:
+        policy.select_action(pre({"observation.state": item["observation.state"][K]}))
+    trained, closed_loop = seen[:steps], seen[steps:]
+    assert len(closed_loop) == steps
+    for t in range(steps):
+        assert torch.equal(trained[t], closed_loop[t]), t
+        pad = trained[t][0, :, -1]
+        assert torch.equal(pad, (torch.arange(K) < K - t).float())
+        assert not trained[t][0, pad.bool(), :-1].any()
+        assert t == 0 or trained[t][0, ~pad.bool(), 13:19].abs().sum() > 0  # the past actions are there
+
+
+def test_select_action_conditions_on_its_own_clipped_outputs_until_reset():
+    cfg = config(history_steps=2, action_transform="none")  # outputs unbounded: the clip shows
+    policy = ILSRDPolicy(cfg, dataset_stats=STATS).eval()
+    with torch.no_grad():
+        policy.model.head.bias.add_(torch.tensor([50.0, -50, 0, 0, 0, 0]))  # past the thrust limits
+    seen = record_history(policy)
+    states = torch.randn(4, 2, 13)
+    low, high = policy._norm_action(policy.action_bounds)
+    for _ in range(2):  # the second episode starts afresh
+        policy.reset()
+        outputs = [policy.select_action({"observation.state": s}) for s in states]
+    assert len(seen) == 8 and torch.equal(seen[4], torch.cat([torch.zeros(2, 2, 19), torch.ones(2, 2, 1)], -1))
+    history = seen[7]
+    assert torch.equal(history[:, :, :13], states[1:3].transpose(0, 1) - states[3].unsqueeze(1))
+    clipped = torch.stack([torch.clamp(outputs[i], low, high) for i in (1, 2)], 1)
+    assert torch.equal(history[:, :, 13:19], clipped) and not torch.equal(clipped, torch.stack(outputs[1:3], 1))
+    assert not history[:, :, 19].any()
+
+
+@pytest.mark.parametrize("prediction", ["action", "state"])
+def test_the_trace_of_a_history_policy_is_its_dense_chunk(prediction):
+    policy = ILSRDPolicy(config(history_steps=2, prediction=prediction), dataset_stats=STATS).eval()
+    with pytest.raises(ValueError, match="history_steps must be 0, got 2"):
+        CompactNetwork(policy)
+    batch = {"observation.state": torch.randn(5, 13), "history": torch.randn(5, 2, 20)}
+    reference = policy.predict_action_chunk(batch)
+    policy.trace_inference()
+    torch.testing.assert_close(policy.predict_action_chunk(batch), reference, rtol=1e-5, atol=1e-6)
+    assert policy._traced
+
+
+def test_lerobot_train_with_history_acts_in_closed_loop_and_export_refuses_it(tiny_dataset, tmp_path):
+    out = tmp_path / "train"
+    run([BIN / "lerobot-train", "--policy.type=ilsrd", "--policy.history_steps=2", f"--dataset.repo_id={REPO}",
+         f"--dataset.root={tiny_dataset}", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+         "--num_workers=0", "--steps=3", "--batch_size=4", "--save_freq=3", "--policy.chunk_size=6",
+         "--policy.chunk_stride=2", f"--output_dir={out}"], tmp_path)
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    controller = PolicyController(checkpoint)
+    assert controller.policy.config.history_steps == 2 and controller.policy.model.history_proj is not None
+    traj = rollout(gym.make("SpacecraftDocking-v0", max_episode_steps=30), controller, seed=3)
+    assert len(traj.actions) == 30 and np.isfinite(traj.actions).all() and len(controller.policy._history) == 2
+    assert (np.abs(traj.actions) <= np.r_[[0.2] * 3, [8.0] * 3]).all()
+    res = cli("ilsrd-export", "--policy-path", checkpoint, "--output-dir", tmp_path / "onnx", cwd=tmp_path)
+    assert "history_steps=2" in error_line(res, "ilsrd-export") and res.returncode == 1
+    assert not (tmp_path / "onnx").exists()
