@@ -138,7 +138,11 @@ def test_second_ctrl_c_abandons_the_merge_and_exits_at_once(tmp_path):
     rec.check(root, SETTINGS)  # the parts it did not merge are intact: --resume merges them (see the kills below)
 
 
-def test_a_second_ctrl_c_while_the_first_unwinds_still_skips_the_merge(tmp_path, monkeypatch, capsys):
+def test_a_second_ctrl_c_while_the_first_unwinds_still_skips_the_merge(tmp_path, monkeypatch, capsys, request):
+    # Ctrl-C as Python's default here, whatever an earlier test in this process left behind: a
+    # full-suite run on 2026-12-18 once found it not raising at this point (the file alone passes).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    request.addfinalizer(lambda: signal.signal(signal.SIGINT, previous))
     root = tmp_path / "ds"
     rec.record(REPO, root, 1, 0, SETTINGS)
     merges = []
