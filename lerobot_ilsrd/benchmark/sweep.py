@@ -65,8 +65,8 @@ SWEEPS = {
 
 
 # `--wide`: out to where the nominal MPC degrades (issue 21): mass and inertia 0.5-2, thrust gain
-# down to 0.4, misalignment to 60°; the noise sweep already reaches 30×.
-WIDE_LEVELS = {"noise": (0.0, 1.0, 3.0, 10.0, 30.0), "mass": (0.5, 0.7, 0.85, 1.0, 1.15, 1.3, 1.5, 2.0),
+# down to 0.4, misalignment to 60°; the noise sweep's own levels already reach 30×.
+WIDE_LEVELS = {"noise": SWEEPS["noise"].levels, "mass": (0.5, 0.7, 0.85, 1.0, 1.15, 1.3, 1.5, 2.0),
                "thrust_gain": (0.4, 0.55, 0.7, 0.85, 1.0, 1.15, 1.3),
                "misalignment": (0.0, 5.0, 10.0, 20.0, 30.0, 45.0, 60.0)}
 
