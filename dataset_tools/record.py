@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import io
 import json
 import logging
 import os
@@ -46,7 +45,6 @@ import re
 import shutil
 import signal
 import sys
-import tarfile
 import tempfile
 import threading
 from collections import Counter
@@ -284,19 +282,12 @@ def record_part_files(jobs: list[EpisodeJob], settings: RecordingSettings, repo_
     with tempfile.TemporaryDirectory(prefix=f"{jobs[0].key}.", suffix=".tmp", dir=where) as tmp:
         part = Path(tmp) / jobs[0].key
         metas = record_part(jobs, settings, part, repo_id, position)
-        buffer = io.BytesIO()
-        with tarfile.open(fileobj=buffer, mode="w") as tar:
-            tar.add(part, arcname=".")
-        return metas, buffer.getvalue()
+        return metas, parallel.pack_dir(part)
 
 
 def store_part(files: bytes, part_dir: Path) -> None:
     """Unpack a part from `record_part_files` at `part_dir` (under a ``.tmp`` name, renamed once whole)."""
-    tmp = part_dir.with_name(part_dir.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    with tarfile.open(fileobj=io.BytesIO(files)) as tar:
-        tar.extractall(tmp, filter="data")
-    os.replace(tmp, part_dir)
+    parallel.unpack_dir(files, part_dir)
 
 
 class _ExecutionNoise:

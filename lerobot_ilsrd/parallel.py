@@ -1,26 +1,39 @@
-"""Where the recorder's, DAgger's and the benchmark's worker tasks run: ``--backend local`` (a
-spawned process pool on this machine, the default) or ``--backend ray`` (Ray tasks, on a local
-Ray started here or the cluster at ``--ray-address``). Ray is an optional extra
-(``pip install -e ".[ray]"``) and is imported only for the Ray backend.
+"""Where the worker tasks of the recorder, DAgger, the benchmark, the sweep and the ablation run:
+``--backend local`` (a spawned process pool on this machine, the default) or ``--backend ray``
+(Ray tasks, on a local Ray started here or the cluster at ``--ray-address``). Ray is an optional
+extra (``pip install -e ".[ray]"``) and is imported only for the Ray backend.
 
 Either way, `run_tasks` yields each result as it finishes; on an error, Ctrl-C or the caller
 stopping early, the tasks in flight are killed with their worker processes and the queued ones
-dropped, so what the caller saved from finished tasks is all that survives. A worker that dies
-(kill -9, OOM) is a `WorkerLost`. Tasks and their results travel pickled: a task writes nothing
-that the caller needs to find on a shared filesystem.
+dropped, so what the caller saved from finished tasks is all that survives. A worker or node that
+dies (kill -9, OOM, a node lost) is a `WorkerLost`, unless the task was given Ray retries
+(`retries`: Ray runs it again, on another node if need be). Tasks and their results travel
+pickled, and so do their input folders (`ship` / `local_copy`: a dataset or a checkpoint goes
+through Ray's object store once and is unpacked in each worker's temp dir), so no node needs a
+shared filesystem.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import os
+import shutil
 import signal
+import socket
+import sys
+import tarfile
+import tempfile
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
 BACKENDS = ("local", "ray")
 RAY_EXTRA = 'pip install -e ".[ray]"'
+CONNECT_TIMEOUT_S = 10.0  # for --ray-address to answer (ray.init itself would retry for minutes)
 
 
 class WorkerLost(RuntimeError):
@@ -37,10 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser, what: str) -> None:
                         help=f"where {what} run: 'local' (--workers spawned processes here) or 'ray' (Ray tasks, "
                              f"at most --workers at a time; the optional extra: {RAY_EXTRA})")
     parser.add_argument("--ray-address", default=None,
-                        help="with --backend ray: the Ray cluster to use (e.g. 'auto', 'ray://head:10001'); "
-                             "default: start a local Ray with --workers CPUs. Every node needs this package "
-                             "installed (and ilsrd-benchmark's --checkpoint files at the same path); results "
-                             "come back to this process, so the outputs need no shared filesystem")
+                        help="with --backend ray: the Ray cluster to use ('HOST:6379' of a `ray start --head`, "
+                             "'auto', 'ray://HEAD:10001'); default: start a local Ray with --workers CPUs. Every "
+                             "node needs this package installed; inputs (datasets, checkpoints) and results travel "
+                             "through Ray, so no node needs a shared filesystem")
 
 
 def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -63,31 +76,68 @@ def import_ray():
     return ray
 
 
+def _check_reachable(address: str) -> None:
+    """Refuse, within `CONNECT_TIMEOUT_S`, a cluster address nothing answers at ('auto' is first
+    resolved as Ray resolves it: RAY_ADDRESS, else the last `ray start` on this machine)."""
+    if address == "auto":
+        try:  # Ray's own resolution (a private function: without it, Ray resolves 'auto' itself)
+            from ray._private.services import canonicalize_bootstrap_address
+        except ImportError:
+            return
+        try:
+            resolved = canonicalize_bootstrap_address("auto")
+        except (ConnectionError, ValueError) as e:
+            raise BackendUnavailable(f"--ray-address auto: no Ray cluster found ({e})") from None
+        if resolved is None:
+            raise BackendUnavailable("--ray-address auto: no Ray cluster found (start one with `ray start --head`)")
+        address = resolved
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        raise BackendUnavailable(f"--ray-address {address}: expected HOST:PORT, 'auto' or ray://HOST:PORT")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as e:
+        raise BackendUnavailable(f"nothing answers at --ray-address {address} within {CONNECT_TIMEOUT_S:g} s "
+                                 f"({e.strerror or e}); is `ray start --head` running there?") from None
+
+
 def connect_ray(address: str | None, workers: int):
     """Ray, connected to the cluster at `address` or to a local Ray started with `workers` CPUs
-    (once per process: later calls reuse the connection, which Ray closes at exit)."""
+    (once per process: later calls reuse the connection, which Ray closes at exit). Says on stderr
+    what it connected to: nodes, CPUs, GPUs."""
     ray = import_ray()
     if not ray.is_initialized():
         try:
             if address is None:
                 ray.init(num_cpus=workers, include_dashboard=False, configure_logging=False)
             else:
+                _check_reachable(address)
                 ray.init(address=address, configure_logging=False)
         except (ConnectionError, RuntimeError, ValueError) as e:
             where = f"--ray-address {address}" if address else "a local Ray"
-            raise BackendUnavailable(f"cannot start or reach {where}: {e}") from None
+            raise BackendUnavailable(f"cannot start or reach {where}: {str(e).splitlines()[0]}") from None
+        nodes = [n for n in ray.nodes() if n["Alive"]]
+        total = Counter()
+        for n in nodes:
+            total.update(n["Resources"])
+        print(f"[ray] {'local Ray' if address is None else address}: {len(nodes)} node(s), {total['CPU']:g} CPUs, "
+              f"{total.get('GPU', 0):g} GPUs", file=sys.stderr, flush=True)
     return ray
 
 
 def run_tasks(fn: Callable, tasks: Sequence[tuple], workers: int, backend: str = "local",
-              ray_address: str | None = None) -> Iterator[tuple[int, object]]:
+              ray_address: str | None = None, *, num_cpus: float = 1, num_gpus: float = 0,
+              retries: int = 0) -> Iterator[tuple[int, object]]:
     """(index, fn(*tasks[index])) for every task as each finishes, at most `workers` at a time
-    (`fn`, its arguments and its result must pickle; `fn` must be importable by the workers)."""
+    (`fn`, its arguments and its result must pickle; `fn` must be importable by the workers).
+    On Ray each task asks for `num_cpus` and `num_gpus`, and one lost with its worker or node is
+    run again up to `retries` times (for tasks safe to repeat); at the end, the tasks per node go
+    to stderr."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "local":
         return _run_local(fn, tasks, workers)
-    return _run_ray(fn, tasks, workers, ray_address)
+    return _run_ray(fn, tasks, workers, ray_address, num_cpus, num_gpus, retries)
 
 
 def _worker_init(parent_pid: int) -> None:
@@ -129,16 +179,26 @@ def _run_local(fn, tasks, workers):
             raise
 
 
-def _run_ray(fn, tasks, workers, address):
+def _on_node(fn: Callable, *args) -> tuple[str, object]:
+    """fn(*args) in a Ray task, with the id of the node that ran it."""
+    import ray
+
+    return ray.get_runtime_context().get_node_id(), fn(*args)
+
+
+def _run_ray(fn, tasks, workers, address, num_cpus, num_gpus, retries):
     ray = connect_ray(address, workers)
-    # No retries: a lost task is the caller's to redo, as with the local pool.
-    remote = ray.remote(num_cpus=1, max_retries=0)(fn)
+    # Retries off by default: a lost task is the caller's to redo, as with the local pool. The
+    # task's name stays fn's, which is what its worker's process title shows (ray::<name>).
+    remote = ray.remote(_on_node).options(name=fn.__name__, num_cpus=num_cpus, num_gpus=num_gpus,
+                                          max_retries=retries)
     queue = iter(enumerate(tasks))
     in_flight: dict = {}
+    per_node: Counter = Counter()
 
     def submit() -> None:
         for i, args in queue:
-            in_flight[remote.remote(*args)] = i
+            in_flight[remote.remote(fn, *args)] = i
             if len(in_flight) >= workers:
                 return
 
@@ -148,10 +208,11 @@ def _run_ray(fn, tasks, workers, address):
             [ref], _ = ray.wait(list(in_flight), num_returns=1)
             i = in_flight.pop(ref)
             try:
-                result = ray.get(ref)
+                node, result = ray.get(ref)
             except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
-                    ray.exceptions.OutOfMemoryError) as e:
-                raise WorkerLost(f"a Ray worker died: {e}") from None
+                    ray.exceptions.OutOfMemoryError, ray.exceptions.ObjectLostError) as e:
+                raise WorkerLost(f"a Ray worker died ({type(e).__name__}): {str(e).splitlines()[0]}") from None
+            per_node[node] += 1
             submit()
             yield i, result
     except BaseException:
@@ -161,3 +222,112 @@ def _run_ray(fn, tasks, workers, address):
             except Exception:  # noqa: BLE001  (a Ray already gone, e.g. after Ctrl-C reached its processes)
                 pass
         raise
+    finally:
+        if per_node:
+            print(f"[ray] {fn.__name__}: {sum(per_node.values())} tasks on {len(per_node)} node(s): " + ", ".join(
+                f"{node[:8]} {n}" for node, n in sorted(per_node.items())), file=sys.stderr, flush=True)
+
+
+def pack_dir(root: Path, entries: Sequence[str] | None = None) -> bytes:
+    """`root` (or only its `entries` that exist) as an uncompressed tar."""
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w") as tar:
+        if entries is None:
+            tar.add(root, arcname=".")
+        for name in entries or ():
+            if (root / name).exists():
+                tar.add(root / name, arcname=name)
+    return buffer.getvalue()
+
+
+def unpack_dir(files: bytes, dest: Path) -> None:
+    """Unpack a `pack_dir` tar at `dest` (under a ``.tmp`` name, renamed once whole)."""
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    with tarfile.open(fileobj=io.BytesIO(files)) as tar:
+        tar.extractall(tmp, filter="data")
+    os.replace(tmp, dest)
+
+
+@dataclass(frozen=True)
+class Shipped:
+    """A folder or file sent to the Ray workers through the object store: `digest` names its content."""
+
+    name: str
+    digest: str
+    ref: object  # a ray.ObjectRef of the `pack_dir` bytes of its parent with it alone
+
+
+_SHIPPED: dict[str, Shipped] = {}  # in the caller: digest → Shipped (each is put once)
+_COPIES: dict[str, Path] = {}  # in a worker: digest → its unpacked copy
+
+
+def ship(path: Path, digest: str) -> Shipped:
+    """`path` (a folder or a file) put into Ray's object store once per `digest` (the caller must
+    be connected)."""
+    if digest not in _SHIPPED:
+        import ray
+
+        _SHIPPED[digest] = Shipped(path.name, digest, ray.put(pack_dir(path.parent, [path.name])))
+    return _SHIPPED[digest]
+
+
+def local_copy(item: Path | Shipped | None) -> Path | None:
+    """A path this process can read: `item` itself, or a `Shipped` one unpacked once per worker
+    process into its temp dir (removed when the worker exits)."""
+    if not isinstance(item, Shipped):
+        return item
+    if item.digest not in _COPIES:
+        import atexit
+
+        import ray
+
+        scratch = Path(tempfile.mkdtemp(prefix=f"ilsrd-{item.digest[:12]}."))
+        atexit.register(shutil.rmtree, scratch, True)
+        unpack_dir(ray.get(item.ref), scratch / "shipped")
+        _COPIES[item.digest] = scratch / "shipped" / item.name
+    return _COPIES[item.digest]
+
+
+class local_cluster:
+    """A Ray cluster of `nodes` node processes on this machine (`ray.cluster_utils.Cluster`, each
+    node its own raylet, object store and workers), `cpus` CPUs each, token auth off; this process
+    connected to it while the ``with`` lasts. For tests and the scaling benchmark: `add_node` and
+    `remove_node` change it while a run goes on."""
+
+    def __init__(self, nodes: int = 2, cpus: int = 1):
+        self.nodes, self.cpus, self.cluster = nodes, cpus, None
+
+    def __enter__(self):
+        from ray.cluster_utils import Cluster
+
+        ray = import_ray()
+        if ray.is_initialized():
+            ray.shutdown()
+        self.cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": self.cpus, "include_dashboard": False},
+                               enable_token_auth=False)
+        for _ in range(self.nodes - 1):
+            self.add_node()
+        self.cluster.wait_for_nodes()
+        connect_ray(self.address, self.cpus * self.nodes)
+        return self
+
+    @property
+    def address(self) -> str:
+        return self.cluster.address
+
+    def add_node(self):
+        return self.cluster.add_node(num_cpus=self.cpus)
+
+    def worker_nodes(self) -> list:
+        return list(self.cluster.worker_nodes)
+
+    def remove_node(self, node) -> None:
+        self.cluster.remove_node(node, allow_graceful=False)
+
+    def __exit__(self, *exc):
+        import ray
+
+        ray.shutdown()
+        self.cluster.shutdown()
+        _SHIPPED.clear()  # its object refs died with the cluster

@@ -54,3 +54,13 @@ def checkpoint(tiny_dataset, tmp_path_factory):
     return train_dir / "checkpoints" / "last" / "pretrained_model"
 
 
+def running(task: str) -> list[int]:
+    """Pids of the Ray workers whose process title says they run `task` now."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and (proc / "cmdline").read_bytes().startswith(f"ray::{task}".encode()):
+                pids.append(int(proc.name))
+        except OSError:
+            continue
+    return pids

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import ray
 
+from conftest import running
 from lerobot_ilsrd import parallel
 from lerobot_ilsrd.benchmark import run as bench
 from lerobot_ilsrd.benchmark.protocols import make_protocol
@@ -83,18 +84,6 @@ def test_ray_benchmark_rows_equal_the_local_backend(local_ray, tmp_path):
                                       np.load(tmp_path / "ray" / b["trajectory"])["states"])
 
 
-def running(task: str) -> list[int]:
-    """Pids of the Ray workers whose process title says they run `task` now."""
-    pids = []
-    for proc in Path("/proc").iterdir():
-        try:
-            if proc.name.isdigit() and (proc / "cmdline").read_bytes().startswith(f"ray::{task}".encode()):
-                pids.append(int(proc.name))
-        except OSError:
-            continue
-    return pids
-
-
 def kill_first_worker_running(task: str, ready) -> threading.Thread:
     """A thread that, once `ready()`, kills -9 the first Ray worker whose title says it runs `task`."""
     def target():
@@ -118,7 +107,7 @@ def test_ctrl_c_with_ray_kills_the_episodes_in_flight_and_a_rerun_computes_only_
 
     def interrupted(*args):
         if (out / bench.EPISODES_FILE).is_file():
-            in_flight.extend(running("_episode_in_worker"))
+            in_flight.extend(running("_episodes_in_worker"))
             raise KeyboardInterrupt
         return real(*args)
 
@@ -147,7 +136,7 @@ def test_a_killed_ray_worker_loses_only_the_episodes_in_flight(local_ray, tmp_pa
     out = tmp_path / "bench"
     out.mkdir()
     log = out / bench.EPISODES_FILE
-    killer = kill_first_worker_running("_episode_in_worker", lambda: log.is_file() and log.read_text().count("\n") >= 1)
+    killer = kill_first_worker_running("_episodes_in_worker", lambda: log.is_file() and log.read_text().count("\n") >= 1)
     with pytest.raises(parallel.WorkerLost):
         bench.evaluate("pid", None, protocol, out, 600, 1, {}, workers=2, backend="ray")
     killer.join(timeout=5)

@@ -19,6 +19,12 @@ training is reused, an interrupted one is run again, DAgger and the evaluation r
 own keys. ``--jobs N`` runs N runs at once. Writes ``ablation.md`` and ``ablation.json``: per
 variant the docked count of each seed, pooled with its 95 % interval, and CS, SEC, ATTP, ATRP,
 ESR as mean ± std over the seeds' means.
+
+``--backend ray`` makes each training run (its lerobot-train and DAgger stages) one Ray task
+asking for ``--cpus-per-run`` CPUs and, with ``--device cuda``, one GPU: the dataset goes to the
+cluster once through Ray's object store, each run's folder (as far as it got) goes with its task
+and comes back whole when it ends, so no node needs a shared filesystem. A task lost with its node
+is run again elsewhere (`RUN_RETRIES`); the evaluations run as Ray tasks too.
 """
 
 from __future__ import annotations
@@ -26,9 +32,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -37,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import parallel
 from ..controllers.registry import controller_for_checkpoint
 from ..dataset_tools import seeds
 from ..dataset_tools.provenance import checkpoint_digest, dataset_digest, write_atomic
@@ -50,6 +59,9 @@ from .protocols import HELDOUT_SEED, make_protocol
 from .run import evaluate, load_done
 
 BASE = "IL-SRD (ours)"
+# What a training run's Ray task takes with it and brings back: the rest of its folder is the evaluation's.
+RUN_ENTRIES = ("run.json", "dataset", "train", "dagger", "train.log", "dagger.log")
+RUN_RETRIES = 2  # Ray runs a training task lost with its worker or node again, up to this many times
 
 
 @dataclass(frozen=True)
@@ -90,19 +102,21 @@ def slug(name: str) -> str:
 
 
 class Stages:
-    """Runs the stages' subprocesses. With `jobs` > 1 runs go in parallel: each stage gets one
-    torch thread (``OMP_NUM_THREADS=1``: on a 2-core CPU two one-thread trainings together make
-    about twice the steps of one two-thread training) and writes its output to ``<run_dir>/<stage>.log``
-    instead of the terminal; `stop()` ends those still running when another run failed."""
+    """Runs the stages' subprocesses. Where runs go in parallel (`threads` set), each stage gets
+    that many torch threads (``OMP_NUM_THREADS``: on a 2-core CPU two one-thread trainings together
+    make about twice the steps of one two-thread training) and writes its output to
+    ``<run_dir>/<stage>.log`` instead of the terminal; `stop()` ends those still running when
+    another run failed."""
 
-    def __init__(self, jobs: int):
-        self.jobs, self.running, self.stopped, self.lock = jobs, set(), False, threading.Lock()
-        self.env = offline_env(**({"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"} if jobs > 1 else {}))
+    def __init__(self, threads: int | None = None):
+        self.threads, self.running, self.stopped, self.lock = threads, set(), False, threading.Lock()
+        self.env = offline_env(**({"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)} if threads else {}))
 
     def __call__(self, cmd: list, what: str, log: Path) -> None:
         argv = [str(c) for c in cmd]
-        self.say(f"{what}: {' '.join(argv[1:])}" + (f" (OMP_NUM_THREADS=1, output: {log})" if self.jobs > 1 else ""))
-        with open(log, "a") if self.jobs > 1 else contextlib.nullcontext() as out:
+        self.say(f"{what}: {' '.join(argv[1:])}" + (f" (OMP_NUM_THREADS={self.threads}, output: {log})"
+                                                     if self.threads else ""))
+        with open(log, "a") if self.threads else contextlib.nullcontext() as out:
             with self.lock:
                 if self.stopped:
                     sys.exit(1)  # another run failed: its error is the one reported
@@ -112,7 +126,7 @@ class Stages:
             with self.lock:
                 self.running.discard(proc)
         if rc:
-            where = log if self.jobs > 1 else "above"
+            where = log if self.threads else "above"
             sys.exit(f"ilsrd-ablation: error: {what} failed (its output: {where}); rerun the same command to resume")
         self.say(f"finished {what}")
 
@@ -140,12 +154,22 @@ def check_settings(run_dir: Path, settings: dict) -> None:
     write_atomic(record, json.dumps(settings, indent=1))
 
 
+def run_settings(name: str, variant: Variant, seed: int, args) -> dict:
+    """What run.json records of a training run (its config's content, not its path)."""
+    config = preset_path(variant.config) if variant.config else args.config_path
+    return {"variant": name, "overrides": variant.overrides, "config": json.loads(config.read_text()), "seed": seed,
+            "steps": args.steps, "recipe": args.recipe, "device": args.device, "dataset": args.dataset}
+
+
+def run_checkpoint(run_dir: Path, args) -> Path:
+    """The final checkpoint of a finished training run: its last DAgger round's, else lerobot-train's."""
+    return final_checkpoint(run_dir / "dagger") if args.dagger_rounds else run_dir / "train" / FINAL_CHECKPOINT
+
+
 def train_run(name: str, variant: Variant, seed: int, args, run_dir: Path, stage: Stages) -> Path:
     """Copy the dataset, lerobot-train the variant, run the DAgger rounds; the final checkpoint."""
     config = preset_path(variant.config) if variant.config else args.config_path
-    check_settings(run_dir, {"variant": name, "overrides": variant.overrides, "config": json.loads(config.read_text()),
-                             "seed": seed, "steps": args.steps, "recipe": args.recipe, "device": args.device,
-                             "dataset": args.dataset})
+    check_settings(run_dir, run_settings(name, variant, seed, args))
     dataset = run_dir / "dataset"
     if not (dataset / "meta" / "info.json").is_file():
         shutil.rmtree(dataset, ignore_errors=True)
@@ -168,7 +192,49 @@ def train_run(name: str, variant: Variant, seed: int, args, run_dir: Path, stage
                   r["segment_steps"], "--train-steps", r["train_steps"], "--batch-size", r["batch_size"],
                   "--eval-episodes", 0, "--decay-lr", r["decay_lr"], "--workers", args.workers, "--num-workers",
                   args.num_workers, "--device", args.device), f"DAgger for {name}, seed {seed}", run_dir / "dagger.log")
-    return final_checkpoint(run_dir / "dagger")
+    return run_checkpoint(run_dir, args)
+
+
+# The fields of the command's arguments a training run reads (`train_run`), sent with its Ray task.
+TASK_FIELDS = ("repo_id", "steps", "recipe", "device", "dataset", "num_workers", "dagger_rounds", "episode_steps")
+
+
+def _train_in_worker(name: str, variant: Variant, seed: int, fields: dict, config: str, dataset: parallel.Shipped,
+                     files: bytes, cpus: int) -> tuple[str | None, bytes, str]:
+    """One training run in a Ray task: its folder (`files`, as far as it got) and the shipped
+    dataset unpacked in a scratch directory, `train_run` there on `cpus` threads (DAgger labelling on as
+    many processes). Returns the error (None if it finished), the run's `RUN_ENTRIES` (logs too,
+    also after a failure) and where it ran, to name the logs by the caller's paths."""
+    import lerobot_ilsrd  # noqa: F401
+
+    scratch = Path(tempfile.mkdtemp(prefix="ilsrd-ablation-"))
+    try:
+        run_dir = scratch / "run"
+        parallel.unpack_dir(files, run_dir)
+        (scratch / "config.json").write_text(config)
+        args = argparse.Namespace(**fields, config_path=scratch / "config.json", workers=cpus,
+                                  dataset_root=parallel.local_copy(dataset))
+        error = None
+        try:
+            train_run(name, variant, seed, args, run_dir, Stages(threads=cpus))
+        except SystemExit as e:  # a failed stage, or run.json made with other settings
+            error = str(e.code)
+        return error, parallel.pack_dir(run_dir, RUN_ENTRIES), str(run_dir)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def take_back(files: bytes, run_dir: Path) -> None:
+    """A Ray task's `RUN_ENTRIES` in place of the run folder's own (each swapped in whole)."""
+    incoming = run_dir.with_name(run_dir.name + ".incoming")
+    parallel.unpack_dir(files, incoming)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for entry in sorted(incoming.iterdir()):
+        old = run_dir / entry.name
+        if old.is_dir():
+            shutil.rmtree(old)
+        os.replace(entry, old)
+    incoming.rmdir()
 
 
 def derived_checkpoint(base: Path, overrides: dict, run_dir: Path) -> Path:
@@ -219,6 +285,68 @@ def table(summaries: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def trained_here(args, out: Path, trained: list[str], inference: list[str], base: Variant, stage: Stages, scored,
+                 derived) -> dict:
+    """Every run on this machine, `args.jobs` at a time: {(variant, seed): (checkpoint, rows)}."""
+    def trained_run(name: str, seed: int) -> tuple[Path, list[dict] | None]:
+        run_dir = out / slug(name) / f"seed_{seed}"
+        checkpoint = train_run(name, args.variants.get(name, base), seed, args, run_dir, stage)
+        return checkpoint, scored(name, checkpoint, run_dir)
+
+    # The inference-time variants are queued after every training: a run waits only on a base
+    # run queued before it (so on one already running or done), and no thread idles on it early.
+    pool = ThreadPoolExecutor(args.jobs)
+    try:
+        runs = {(n, s): pool.submit(trained_run, n, s) for n in trained for s in args.seeds}
+        runs |= {(n, s): pool.submit(lambda n, s: derived(n, s, runs[BASE, s].result()[0]), n, s)
+                 for n in inference for s in args.seeds}
+        finished, _ = wait(runs.values(), return_when=FIRST_EXCEPTION)  # the first failure, in whichever run
+        for future in finished:
+            if future.exception() is not None:
+                raise future.exception()
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        stage.stop()
+        raise
+    pool.shutdown()
+    return {key: future.result() for key, future in runs.items()}
+
+
+def trained_on_ray(args, out: Path, trained: list[str], base: Variant, scored) -> dict:
+    """Every training run as one Ray task, all submitted at once (the cluster's free CPUs and GPUs
+    decide how many run), each evaluated as its task comes back: {(variant, seed): (checkpoint, rows)}."""
+    parallel.connect_ray(args.ray_address, args.cpus_per_run)
+    dataset = parallel.ship(args.dataset_root, args.dataset)
+    fields = {k: getattr(args, k) for k in TASK_FIELDS}
+    keys, tasks = [], []
+    for name in trained:
+        variant = args.variants.get(name, base)
+        config = (preset_path(variant.config) if variant.config else args.config_path).read_text()
+        for seed in args.seeds:
+            run_dir = out / slug(name) / f"seed_{seed}"
+            check_settings(run_dir, run_settings(name, variant, seed, args))  # a rerun with others: refused here
+            keys.append((name, seed))
+            tasks.append((name, variant, seed, fields, config, dataset, parallel.pack_dir(run_dir, RUN_ENTRIES),
+                          args.cpus_per_run))
+            print(f"[ablation] training {name}, seed {seed}: a Ray task ({args.cpus_per_run} CPU"
+                  f"{', 1 GPU' if args.device.startswith('cuda') else ''})", flush=True)
+    runs = {}
+    gpus = 1 if args.device.startswith("cuda") else 0
+    with contextlib.closing(parallel.run_tasks(_train_in_worker, tasks, len(tasks), "ray", args.ray_address,
+                                               num_cpus=args.cpus_per_run, num_gpus=gpus,
+                                               retries=RUN_RETRIES)) as finished:
+        for i, (error, files, there) in finished:
+            name, seed = keys[i]
+            run_dir = out / slug(name) / f"seed_{seed}"
+            take_back(files, run_dir)
+            if error:
+                sys.exit(error.replace(there, str(run_dir)))
+            print(f"[ablation] finished training {name}, seed {seed}", flush=True)
+            checkpoint = run_checkpoint(run_dir, args)
+            runs[name, seed] = checkpoint, scored(name, checkpoint, run_dir)
+    return runs
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="ilsrd-ablation", description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
@@ -247,9 +375,15 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="runs at once, each stage on one torch thread, its output in <run_dir>/<stage>.log "
                         "(on a 2-core CPU, 2 trains about twice as fast as 1: see the README)")
     p.add_argument("--num-workers", type=int, default=0, help="lerobot-train data-loading workers")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help="lerobot-train's device; with --backend ray, 'cuda' makes each "
+                                                   "training run's task ask for a GPU")
+    parallel.add_arguments(p, "the training runs (one Ray task each, every run submitted at once) and evaluations")
+    p.add_argument("--cpus-per-run", type=int, default=1,
+                   help="with --backend ray: the CPUs each training run's task asks for (its torch threads and "
+                        "DAgger labelling processes)")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/ablation"))
     args = p.parse_args(argv)
+    parallel.check_arguments(p, args)
     try:
         args.config_path = preset_path(args.config_path or f"ilsrd_{args.preset}")
     except ValueError as e:
@@ -269,7 +403,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     if not args.seeds or len(set(args.seeds)) != len(args.seeds) or min(args.seeds) < 0:
         p.error(f"--seeds must be distinct integers >= 0, got {args.seeds}")
     for name in ("steps", "dagger_rollouts", "label_every", "segment_steps", "dagger_train_steps", "batch_size",
-                 "episodes", "runs", "initial_states", "episode_steps", "workers", "jobs"):
+                 "episodes", "runs", "initial_states", "episode_steps", "workers", "jobs", "cpus_per_run"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("dagger_rounds", "num_workers"):
@@ -303,45 +437,33 @@ def main(argv=None) -> None:
     trained = [n for n in args.variants if n not in inference]
     if inference and BASE not in trained:
         trained.insert(0, BASE)  # trained for its checkpoints only
-    stage = Stages(args.jobs)
-    if args.jobs > 1:
+    stage = Stages(1 if args.jobs > 1 else None)
+    if args.jobs > 1 or args.backend == "ray":
         import torch
 
-        torch.set_num_threads(1)  # the evaluations run in parallel too
+        torch.set_num_threads(1)  # the evaluations run in parallel too (on Ray: as its one-CPU workers do)
 
     def scored(name: str, checkpoint: Path, run_dir: Path) -> list[dict] | None:
         if name not in args.variants:
             return None  # the base, trained for its checkpoints only
         rows = evaluate(controller_for_checkpoint(checkpoint), checkpoint, protocol, run_dir, args.episode_steps, 25,
-                        load_done(run_dir))
+                        load_done(run_dir), args.workers, args.backend, args.ray_address)
         return [r["metrics"] for r in rows]
 
-    def trained_run(name: str, seed: int) -> tuple[Path, list[dict] | None]:
+    def derived(name: str, seed: int, base_checkpoint: Path) -> tuple[Path, list[dict] | None]:
         run_dir = out / slug(name) / f"seed_{seed}"
-        checkpoint = train_run(name, args.variants.get(name, base), seed, args, run_dir, stage)
+        checkpoint = derived_checkpoint(base_checkpoint, args.variants[name].overrides, run_dir)
         return checkpoint, scored(name, checkpoint, run_dir)
 
-    def derived_run(name: str, seed: int, base_run) -> tuple[Path, list[dict] | None]:
-        run_dir = out / slug(name) / f"seed_{seed}"
-        checkpoint = derived_checkpoint(base_run.result()[0], args.variants[name].overrides, run_dir)
-        return checkpoint, scored(name, checkpoint, run_dir)
-
-    # The inference-time variants are queued after every training: a run waits only on a base
-    # run queued before it (so on one already running or done), and no thread idles on it early.
-    pool = ThreadPoolExecutor(args.jobs)
     try:
-        runs = {(n, s): pool.submit(trained_run, n, s) for n in trained for s in args.seeds}
-        runs |= {(n, s): pool.submit(derived_run, n, s, runs[BASE, s]) for n in inference for s in args.seeds}
-        finished, _ = wait(runs.values(), return_when=FIRST_EXCEPTION)  # the first failure, in whichever run
-        for future in finished:
-            if future.exception() is not None:
-                raise future.exception()
-        results = {n: {s: runs[n, s].result()[1] for s in args.seeds} for n in args.variants}
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        stage.stop()
-        raise
-    pool.shutdown()
+        if args.backend == "ray":
+            runs = trained_on_ray(args, out, trained, base, scored)
+            runs |= {(n, s): derived(n, s, runs[BASE, s][0]) for n in inference for s in args.seeds}
+        else:
+            runs = trained_here(args, out, trained, inference, base, stage, scored, derived)
+    except (parallel.WorkerLost, parallel.BackendUnavailable) as e:
+        sys.exit(f"ilsrd-ablation: error: {e}; the finished runs are saved, rerun the same command to resume")
+    results = {n: {s: runs[n, s][1] for s in args.seeds} for n in args.variants}
     summaries = {name: variant_summary(results[name]) for name in args.variants}
     what = (f"{args.episodes} held-out episodes (seeds {args.seed}-{args.seed + args.episodes - 1})"
             if args.protocol == "heldout" else f"the paper protocol ({args.initial_states} starts × {args.runs} runs)")

@@ -73,43 +73,60 @@ def save_episode(out: Path, key: str, settings: dict, traj: Trajectory, task) ->
     return row
 
 
-_WORKER_SETUP: dict = {}  # in a pool worker: (controller, protocol, steps, checkpoint) → (env, controller)
+_WORKER_SETUP: dict = {}  # in a worker: (controller, checkpoint, protocol, steps) → (env, controller)
 
 
-def _episode_in_worker(name: str, checkpoint: Path | None, protocol: Protocol, episode_steps: int,
-                       episode: Episode) -> Trajectory:
-    """One episode in a worker process, local or Ray (its env and controller are built once per
-    worker; a checkpoint must be readable at the same path there)."""
+def _episodes_in_worker(name: str, checkpoint: Path | parallel.Shipped | None, protocol: Protocol,
+                        episode_steps: int, episodes: list[Episode]) -> list[Trajectory]:
+    """Episodes in a worker process, local or Ray: all in one batch for a learned policy (one
+    forward pass per step), else one after another. Its env and controller are built once per
+    worker; `checkpoint` is a path there or a folder shipped through Ray (`parallel.ship`)."""
     import lerobot_ilsrd  # noqa: F401  (registers the env in a spawned worker)
 
+    checkpoint = parallel.local_copy(checkpoint)
     key = (name, str(checkpoint), protocol.name, json.dumps(protocol.env_kwargs, sort_keys=True), episode_steps)
     if key not in _WORKER_SETUP:
         env = protocol.make_env(episode_steps)
         _WORKER_SETUP[key] = env, make_controller(name, env, checkpoint)
-    env, controller = _WORKER_SETUP[key]
-    return rollout(env, controller, **episode.reset_kwargs())
+    return _run_group(*_WORKER_SETUP[key], protocol, episode_steps, episodes)
 
 
-def _unbatched_rollouts(name: str, checkpoint: Path | None, protocol: Protocol, episode_steps: int,
-                        episodes: list[Episode], workers: int, env, controller, backend: str = "local",
-                        ray_address: str | None = None):
-    """(episode, trajectory) as each finishes: here, or over `workers` worker tasks of `backend`
-    (`parallel.run_tasks`: on Ctrl-C or a failed episode the finished ones are saved, the rest dropped)."""
-    if workers == 1 and backend == "local":
-        for episode in episodes:
-            yield episode, rollout(env, controller, **episode.reset_kwargs())
+def _run_group(env, controller, protocol: Protocol, episode_steps: int, episodes: list[Episode]) -> list[Trajectory]:
+    """`episodes` in one batch for a learned policy (one forward pass per step), else one after another on `env`."""
+    if hasattr(controller, "act_batch"):
+        envs = [protocol.make_env(episode_steps) for _ in episodes]
+        return rollout_batch(envs, controller, [e.reset_kwargs() for e in episodes])
+    return [rollout(env, controller, **e.reset_kwargs()) for e in episodes]
+
+
+def _rollouts(name: str, checkpoint: Path | None, digest: str | None, protocol: Protocol, episode_steps: int,
+              episodes: list[Episode], batch_size: int, workers: int, backend: str, ray_address: str | None):
+    """(episode, trajectory) as each finishes. A learned policy steps `batch_size` envs at once;
+    here in this process on the local backend, else in tasks of `backend` (`parallel.run_tasks`,
+    at most `workers` at a time: one batch or one episode a task, the checkpoint shipped to Ray's
+    workers; on Ctrl-C or a failed task the finished episodes are saved, the rest dropped)."""
+    env = protocol.make_env(episode_steps)
+    controller = make_controller(name, env, checkpoint)
+    group = batch_size if hasattr(controller, "act_batch") else 1
+    groups = [episodes[i:i + group] for i in range(0, len(episodes), group)]
+    if backend == "local" and (group > 1 or workers == 1):
+        for g in groups:
+            yield from zip(g, _run_group(env, controller, protocol, episode_steps, g))
         return
-    tasks = [(name, checkpoint, protocol, episode_steps, e) for e in episodes]
-    for i, traj in parallel.run_tasks(_episode_in_worker, tasks, workers, backend, ray_address):
-        yield episodes[i], traj
+    if backend == "ray" and checkpoint is not None:
+        parallel.connect_ray(ray_address, workers)
+        checkpoint = parallel.ship(checkpoint, digest)
+    tasks = [(name, checkpoint, protocol, episode_steps, g) for g in groups]
+    for i, trajs in parallel.run_tasks(_episodes_in_worker, tasks, min(workers, len(tasks)), backend, ray_address):
+        yield from zip(groups[i], trajs)
 
 
 def evaluate(name: str, checkpoint: Path | None, protocol: Protocol, out: Path, episode_steps: int,
              batch_size: int, done: dict, workers: int = 1, backend: str = "local",
              ray_address: str | None = None) -> list[dict]:
-    """Run the protocol's episodes for one controller that are not in `done` (batched when it
-    can, else over `workers` processes of `backend`, `lerobot_ilsrd.parallel`; `done` is
-    updated); returns all its rows in protocol order, with their `index` in it."""
+    """Run the protocol's episodes for one controller that are not in `done` (`_rollouts`: batched
+    when it can, over `workers` tasks of `backend`; `done` is updated); returns all its rows in
+    protocol order, with their `index` in it."""
     from tqdm import tqdm
 
     digest = None if checkpoint is None else checkpoint_digest(checkpoint)
@@ -117,23 +134,13 @@ def evaluate(name: str, checkpoint: Path | None, protocol: Protocol, out: Path, 
     keys = {i: settings_digest(s) for i, s in settings.items()}
     todo = [e for e in protocol.episodes if keys[e.index] not in done]
     if todo:
-        env = protocol.make_env(episode_steps)
-        task = metrics.DockingTask.from_env(env)
-        controller = make_controller(name, env, checkpoint)
+        task = metrics.DockingTask.from_env(protocol.make_env(episode_steps))
         bar = tqdm(total=len(protocol.episodes), initial=len(protocol.episodes) - len(todo),
                    desc=f"{protocol.name}: {row_label(name, protocol.env_kwargs.get('safety_filter', 'none'))}",
                    unit="ep")
-        if hasattr(controller, "act_batch"):
-            def finished():
-                for i in range(0, len(todo), batch_size):
-                    group = todo[i:i + batch_size]
-                    envs = [protocol.make_env(episode_steps) for _ in group]
-                    yield from zip(group, rollout_batch(envs, controller, [e.reset_kwargs() for e in group]))
-        else:
-            def finished():
-                return _unbatched_rollouts(name, checkpoint, protocol, episode_steps, todo, min(workers, len(todo)),
-                                           env, controller, backend, ray_address)
-        for episode, traj in finished():
+        finished = _rollouts(name, checkpoint, digest, protocol, episode_steps, todo, batch_size, workers, backend,
+                             ray_address)
+        for episode, traj in finished:
             key = keys[episode.index]
             done[key] = save_episode(out, key, settings[episode.index], traj, task)
             bar.update()

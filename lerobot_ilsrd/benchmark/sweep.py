@@ -17,6 +17,9 @@ benchmark's ``episodes.jsonl`` and trajectories, under the benchmark's episode k
 resumes, the nominal level is computed once for all sweeps, and an ``ilsrd-benchmark``
 heldout run in the same folder (same seeds and steps) is reused. ``--safety-filter none,asif``
 adds a row per controller flown behind the env's run-time assurance ("<controller> + ASIF").
+``--backend ray`` runs each point's episodes as Ray tasks (one episode, or one ``--batch-size``
+batch of a learned policy, a task; its checkpoint shipped through Ray's object store), at most
+``--workers`` at a time.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
+from .. import parallel
 from ..dataset_tools import seeds
 from ..dataset_tools.provenance import CorruptFileError, checkpoint_digest, write_atomic
 from ..envs import metrics
@@ -161,9 +165,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=HELDOUT_SEED, help="first seed (test range; validation for choices)")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--batch-size", type=int, default=25, help="envs stepped together for learned policies")
-    p.add_argument("--workers", type=int, default=1, help="processes for controllers that act on one env at a time")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes for controllers that act on one env at a time; with --backend ray, tasks at once")
+    parallel.add_arguments(p, "the episodes (of a learned policy: its batches)")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/sweep"))
     args = p.parse_args(argv)
+    parallel.check_arguments(p, args)
     resolve_controllers(p, args)
     args.sweeps = comma_list(p, args.sweeps, "sweep", SWEEPS)
     for name in ("episodes", "episode_steps", "batch_size", "workers"):
@@ -217,8 +224,12 @@ def main(argv=None) -> None:
             for level in sweep.levels:
                 protocol = with_safety_filter(sweep.protocol(level, episodes), mode)
                 print(f"[sweep] {name} = {level:g}: {label}", file=sys.stderr, flush=True)
-                rows = evaluate(controller, args.checkpoints.get(controller), protocol, out, args.episode_steps,
-                                args.batch_size, done, args.workers)
+                try:
+                    rows = evaluate(controller, args.checkpoints.get(controller), protocol, out, args.episode_steps,
+                                    args.batch_size, done, args.workers, args.backend, args.ray_address)
+                except (parallel.WorkerLost, parallel.BackendUnavailable) as e:
+                    sys.exit(f"ilsrd-sweep: error: {e}; the finished episodes are saved, rerun the same command "
+                             "to resume")
                 summaries[label][level] = point_summary(rows)
         plot(sweep, summaries, out / f"fig_{name}.png", f"{name}: {args.episodes} episodes per point")
         sections.append(f"## `{name}`\n\n{table(sweep, summaries)}\n\n![{name}](fig_{name}.png)\n")

@@ -225,6 +225,35 @@ def bench_scaling(episodes: int = 12, steps: int = 400, no_ops: int = 200) -> di
     return out
 
 
+def bench_cluster(episodes: int = 16, steps: int = 400) -> dict[str, tuple[float, str]]:
+    """The same `ilsrd-benchmark` workload (MPC episodes from heldout starts, validation seeds,
+    `steps` steps each) on a local Ray cluster of 1 and then 2 nodes (`parallel.local_cluster`,
+    1 CPU a node, each a fresh cluster whose workers first run one 2-step episode each, so that
+    neither the cluster's start nor its workers' imports are timed), in episodes per minute, and
+    the 2-node rate over the 1-node rate."""
+    import tempfile
+
+    from lerobot_ilsrd import parallel
+    from lerobot_ilsrd.benchmark.protocols import make_protocol
+    from lerobot_ilsrd.benchmark.run import evaluate
+    from lerobot_ilsrd.dataset_tools import seeds
+
+    protocol = make_protocol("heldout", episodes=episodes, seed=seeds.first("validation"))
+    out, rates = {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for nodes in (1, 2):
+            with parallel.local_cluster(nodes=nodes, cpus=1) as cluster:
+                warm_up = make_protocol("heldout", episodes=nodes, seed=seeds.first("validation") + episodes)
+                evaluate("mpc", None, warm_up, Path(tmp) / f"warm_up_{nodes}", 2, 1, {}, nodes, "ray", cluster.address)
+                t0 = time.perf_counter()
+                evaluate("mpc", None, protocol, Path(tmp) / f"nodes_{nodes}", steps, 1, {}, nodes, "ray",
+                         cluster.address)
+                rates[nodes] = episodes / (time.perf_counter() - t0) * 60
+            out[f"cluster_mpc_{nodes}_node{'s' if nodes > 1 else ''}"] = (rates[nodes], "episodes/min")
+    out["cluster_2_nodes_over_1_node"] = (rates[2] / rates[1], "ratio")
+    return out
+
+
 def _filter_step_times(env: gym.Env, controller, seed: int, options: dict | None = None) -> tuple[list, list]:
     """Wall times (s) of the env's safety filter on every step of one episode, split into the
     steps it passed and the steps it edited (or backed up)."""
@@ -420,7 +449,7 @@ def bench_deploy(min_steps: int = 10_000) -> dict[str, tuple[float, str]]:
 
 
 SECTIONS = {"env": bench_env, "mpc": bench_mpc, "record": bench_record, "policy": bench_policy,
-            "scaling": bench_scaling, "safety": bench_safety, "deploy": bench_deploy}
+            "scaling": bench_scaling, "cluster": bench_cluster, "safety": bench_safety, "deploy": bench_deploy}
 
 
 def main(argv=None) -> None:
