@@ -18,6 +18,7 @@ import ray
 
 from conftest import running
 from lerobot_ilsrd import parallel
+from lerobot_ilsrd.benchmark import ablation, sweep
 from lerobot_ilsrd.benchmark import run as bench
 from lerobot_ilsrd.benchmark.protocols import make_protocol
 from lerobot_ilsrd.dataset_tools import record as rec
@@ -173,7 +174,8 @@ def test_dagger_labels_through_the_chosen_backend(monkeypatch, tmp_path):
     assert calls[0][4:] == (2, 1, "ray", "auto")  # workers, group, backend, address
 
 
-CLIS = {"ilsrd-record": rec.parse_args, "ilsrd-benchmark": bench.parse_args,
+CLIS = {"ilsrd-record": rec.parse_args, "ilsrd-benchmark": bench.parse_args, "ilsrd-sweep": sweep.parse_args,
+        "ilsrd-ablation": lambda argv: ablation.parse_args(["--dataset-root", "nowhere", *argv]),
         "ilsrd-dagger": lambda argv: dagger.main(["--dataset-root", "nowhere", "--policy-path", "nothing", *argv])}
 
 

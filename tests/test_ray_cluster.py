@@ -78,6 +78,31 @@ def test_a_bad_address_fails_within_seconds_with_one_line(tmp_path):
     assert not ray.is_initialized()
 
 
+@pytest.mark.parametrize("device, gpus", [("cpu", 0), ("cuda", 1)])
+def test_each_training_run_asks_ray_for_its_cpus_and_a_gpu_with_cuda(tiny_dataset, tmp_path, monkeypatch, device, gpus):
+    asked = []
+
+    def run_tasks(fn, tasks, workers, backend, address, **resources):
+        asked.append((fn.__name__, len(tasks), workers, backend, address, resources))
+        raise KeyboardInterrupt  # enough: what was asked for is known
+
+    monkeypatch.setattr(parallel, "connect_ray", lambda *args: None)
+    monkeypatch.setattr(parallel, "ship", lambda path, digest: parallel.Shipped(path.name, digest, None))
+    monkeypatch.setattr(parallel, "run_tasks", run_tasks)
+    with pytest.raises(KeyboardInterrupt):
+        ablation.main(["--dataset-root", str(tiny_dataset), "--variants", "IL-SRD (ours),Zero Initial Target",
+                       "--seeds", "7,8", "--device", device, "--cpus-per-run", "3", "--backend", "ray",
+                       "--ray-address", "head:6379", "--output-dir", str(tmp_path)])
+    assert asked == [("_train_in_worker", 4, 4, "ray", "head:6379",
+                      {"num_cpus": 3, "num_gpus": gpus, "retries": ablation.RUN_RETRIES})]
+
+
+def test_cpus_per_run_below_one_is_refused(tiny_dataset, capsys):
+    with pytest.raises(SystemExit):
+        ablation.parse_args(["--dataset-root", str(tiny_dataset), "--cpus-per-run", "0"])
+    assert "--cpus-per-run must be >= 1, got 0" in capsys.readouterr().err
+
+
 def ray_processes(temp_dir: Path) -> list[int]:
     """Pids of the processes whose command line names `temp_dir` (a `ray start --temp-dir`'s)."""
     pids = []
