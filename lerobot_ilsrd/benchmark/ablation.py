@@ -315,7 +315,7 @@ def trained_here(args, out: Path, trained: list[str], inference: list[str], base
 def trained_on_ray(args, out: Path, trained: list[str], base: Variant, scored) -> dict:
     """Every training run as one Ray task, all submitted at once (the cluster's free CPUs and GPUs
     decide how many run), each evaluated as its task comes back: {(variant, seed): (checkpoint, rows)}."""
-    parallel.connect_ray(args.ray_address, args.cpus_per_run)
+    parallel.connect_ray(args.ray_address, args.workers)  # a local Ray: --workers CPUs, as for the other CLIs
     dataset = parallel.ship(args.dataset_root, args.dataset)
     fields = {k: getattr(args, k) for k in TASK_FIELDS}
     keys, tasks = [], []
@@ -370,7 +370,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--runs", type=int, default=1, help="paper protocol: runs per start state")
     p.add_argument("--initial-states", type=int, default=5, help="paper protocol: start states")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
-    p.add_argument("--workers", type=int, default=2, help="expert processes of the DAgger labelling")
+    p.add_argument("--workers", type=int, default=2,
+                   help="expert processes of the DAgger labelling; with --backend ray, evaluation tasks at once "
+                        "(and the CPUs of a local Ray, without --ray-address)")
     p.add_argument("--jobs", type=int, default=1,
                    help="runs at once, each stage on one torch thread, its output in <run_dir>/<stage>.log "
                         "(on a 2-core CPU, 2 trains about twice as fast as 1: see the README)")
