@@ -14,6 +14,18 @@ def command(tool: str, *args) -> list[str]:
     return [str(Path(sys.executable).parent / tool), *(str(a) for a in args)]
 
 
+# Before exec'ing the command: ask Linux to SIGKILL this process when its parent dies
+# (PR_SET_PDEATHSIG = 1; kept across exec). Elsewhere the command runs as it is.
+_GUARD = ("import ctypes, os, sys\nif sys.platform == 'linux': ctypes.CDLL(None).prctl(1, 9)\n"
+          "os.execv(sys.argv[1], sys.argv[1:])")
+
+
+def dying_with_parent(argv: list[str]) -> list[str]:
+    """`argv` run so that it is killed with the process that starts it (a cancelled Ray task or a
+    kill -9 then leaves no lerobot-train behind; Ctrl-C and normal exits are unchanged)."""
+    return [sys.executable, "-c", _GUARD, *argv]
+
+
 def offline_env(**extra: str) -> dict[str, str]:
     """The environment for a stage: HF_HUB_OFFLINE=1 unless the caller set it, plus `extra`."""
     return {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1"), **extra}

@@ -109,7 +109,8 @@ def connect_ray(address: str | None, workers: int):
     if not ray.is_initialized():
         try:
             if address is None:
-                ray.init(num_cpus=workers, include_dashboard=False, configure_logging=False)
+                # address="local": a new Ray here, even where a `ray start` (or a test cluster) left its address
+                ray.init(address="local", num_cpus=workers, include_dashboard=False, configure_logging=False)
             else:
                 _check_reachable(address)
                 ray.init(address=address, configure_logging=False)

@@ -277,3 +277,28 @@ def test_a_task_with_retries_lost_with_its_node_runs_again_on_the_other(cluster,
     results = dict(parallel.run_tasks(time.sleep, [(3,), (3,)], 2, "ray", retries=1))
     assert results == {0: None, 1: None}
     assert "[ray] sleep: 2 tasks on 1 node(s)" in capfd.readouterr().err
+
+
+def test_a_stage_dies_with_the_process_that_started_it(tmp_path):
+    """A stage started through `dying_with_parent` by a process then killed -9 (as a cancelled
+    Ray task's worker is) is killed too, instead of training on, orphaned."""
+    import sys
+
+    from lerobot_ilsrd.lerobot_cli import dying_with_parent
+
+    marker = tmp_path / "stage.pid"
+    code = ("import subprocess, sys, time\n"
+            f"p = subprocess.Popen({dying_with_parent(['/bin/sh', '-c', f'echo $$ > {marker}; exec sleep 60'])!r})\n"
+            "time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.monotonic() + 30
+    while not (marker.is_file() and marker.read_text().strip()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    stage = int(marker.read_text())
+    assert Path(f"/proc/{stage}").exists()
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while Path(f"/proc/{stage}").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not Path(f"/proc/{stage}").exists() or "Z" in Path(f"/proc/{stage}/stat").read_text().split()[2]

@@ -51,7 +51,7 @@ from ..dataset_tools import seeds
 from ..dataset_tools.provenance import checkpoint_digest, dataset_digest, write_atomic
 from ..envs import metrics
 from ..envs.task import EPISODE_STEPS
-from ..lerobot_cli import FINAL_CHECKPOINT, command, lerobot_train, offline_env
+from ..lerobot_cli import FINAL_CHECKPOINT, command, dying_with_parent, lerobot_train, offline_env
 from ..output_dir import create_output_dir
 from ..presets import preset_path
 from ..workflows.dagger import final_checkpoint
@@ -120,7 +120,8 @@ class Stages:
             with self.lock:
                 if self.stopped:
                     sys.exit(1)  # another run failed: its error is the one reported
-                proc = subprocess.Popen(argv, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None)
+                proc = subprocess.Popen(dying_with_parent(argv), env=self.env, stdout=out,
+                                        stderr=subprocess.STDOUT if out else None)
                 self.running.add(proc)
             rc = proc.wait()
             with self.lock:
