@@ -334,3 +334,18 @@ def test_the_compact_network_is_dense_chunk_rewritten(kw, one_token):
     state = torch.randn(9, 13, generator=g)
     with torch.no_grad():
         torch.testing.assert_close(compact(state), policy.dense_chunk(state), rtol=1e-4, atol=2e-5)
+
+
+def test_an_attention_whose_output_bias_cannot_move_onto_its_values_still_traces(monkeypatch):
+    """W_o too ill-conditioned to fold (forced here; seen with a trained checkpoint): the bias is
+    kept as a buffer of its own, the trace (the PyTorch controller's path) runs and is dense_chunk."""
+    from lerobot_ilsrd.policies.ilsrd import compact_ilsrd
+
+    monkeypatch.setattr(compact_ilsrd.Attention, "FOLD_CONDITION", 0.0)
+    policy = ILSRDPolicy(config(), dataset_stats=STATS).eval()
+    policy.trace_inference()
+    state = torch.randn(4, 13)
+    with torch.no_grad():
+        torch.testing.assert_close(policy.predict_action_chunk({"observation.state": state}),
+                                   policy.dense_chunk(state), rtol=1e-4, atol=2e-5)
+    assert policy._traced and all(ly.self_attn.b_out is not None for ly in CompactNetwork(policy).decoder)

@@ -73,7 +73,7 @@ class Attention(nn.Module):
         self.register_buffer("b_vout", b_out)
         folds = torch.linalg.cond(w_out.double()) < self.FOLD_CONDITION
         beta = torch.linalg.solve(w_out.double(), b_out.double()).float() if folds else torch.zeros(d)
-        self.register_buffer("b_out", None if folds else b_out)
+        self.register_buffer("b_out", None if folds else b_out.clone())  # a buffer of its own: tracing refuses shared ones
         self.register_buffer("w_q", wq.contiguous())
         self.register_buffer("c_q", bq if q_pos is None else q_pos @ wq + bq)
         self.register_buffer("w_kv", torch.cat([wk, wv], 1).contiguous())
