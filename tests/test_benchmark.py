@@ -160,12 +160,13 @@ def test_ablation_stage_failure_with_parallel_runs_names_its_log(tiny_dataset, t
 def test_ablation_summary_is_mean_and_spread_over_seeds():
     from lerobot_ilsrd.benchmark import ablation
 
-    def ep(success, ttp, cs):
-        return {"success": success, "ttp": ttp, "trp": 0.0, "sec": 1.0, "esr": -1.0, "cs": cs, "dock_step": None}
+    def ep(success, ttp, cs, collided=False):
+        return {"success": success, "ttp": ttp, "trp": 0.0, "sec": 1.0, "esr": -1.0, "cs": cs, "dock_step": None,
+                "collided": collided}
 
-    s = ablation.variant_summary({1: [ep(True, 0.1, 10), ep(False, 0.3, None)], 2: [ep(True, 0.5, None)] * 2})
-    assert s["docked"] == {1: 1, 2: 2} and s["pooled_rate"] == 0.75
+    s = ablation.variant_summary({1: [ep(True, 0.1, 10), ep(False, 0.3, None, True)], 2: [ep(True, 0.5, None)] * 2})
+    assert s["docked"] == {1: 1, 2: 2} and s["pooled_rate"] == 0.75 and s["collisions"] == 1
     assert s["ttp"]["mean"] == pytest.approx(0.35) and s["ttp"]["std"] == pytest.approx(0.15)
     assert s["cs"] == {"mean": 10.0, "std": 0.0, "seeds": 1}  # seed 2 never settles
     row = ablation.table({"X": s}).splitlines()[-1]
-    assert row.startswith("| X | 1/2, 2/2 | 75% [") and "10 ± 0 (1 seeds)" in row
+    assert row.startswith("| X | 1/2, 2/2 | 75% [") and "] | 1/4 | " in row and "10 ± 0 (1 seeds)" in row

@@ -17,8 +17,8 @@ DAgger grows; the original is never written), ``train/``, ``dagger/``, the evalu
 ``episodes.jsonl`` and trajectories (the benchmark's keys). Every stage resumes: a finished
 training is reused, an interrupted one is run again, DAgger and the evaluation resume on their
 own keys. ``--jobs N`` runs N runs at once. Writes ``ablation.md`` and ``ablation.json``: per
-variant the docked count of each seed, pooled with its 95 % interval, and CS, SEC, ATTP, ATRP,
-ESR as mean ± std over the seeds' means.
+variant the docked count of each seed, pooled with its 95 % interval, the collisions with the
+chief, and CS, SEC, ATTP, ATRP, ESR as mean ± std over the seeds' means.
 
 ``--backend ray`` makes each training run (its lerobot-train and DAgger stages) one Ray task
 asking for ``--cpus-per-run`` CPUs and, with ``--device cuda``, one GPU: the dataset goes to the
@@ -256,11 +256,13 @@ SUMMARY = (("cs", "CS", "{:.0f}"), ("sec", "SEC (J/step)", "{:.3f}"), ("ttp", "A
 
 
 def variant_summary(per_seed: dict[int, list[dict]]) -> dict:
-    """Docked count per seed, pooled with its Wilson interval, and each metric's mean ± std over
+    """Docked count per seed, pooled with its Wilson interval, the collisions with the chief
+    (pooled), and each metric's mean ± std over
     the seeds' episode means (a seed without any defined value, e.g. CS never reached, is left out)."""
     docked = {s: sum(m["success"] for m in eps) for s, eps in per_seed.items()}
     n = sum(len(eps) for eps in per_seed.values())
     out = {"docked": docked, "episodes": {s: len(eps) for s, eps in per_seed.items()},
+           "collisions": sum(bool(m.get("collided")) for eps in per_seed.values() for m in eps),
            "pooled_rate": sum(docked.values()) / n, "pooled_interval": metrics.wilson_interval(sum(docked.values()), n)}
     summaries = [metrics.summarize(eps) for eps in per_seed.values()]
     for key, _, _ in SUMMARY:
@@ -272,8 +274,8 @@ def variant_summary(per_seed: dict[int, list[dict]]) -> dict:
 
 
 def table(summaries: dict[str, dict]) -> str:
-    lines = ["| variant | docked per seed | docked, pooled [95 % CI] | " + " | ".join(c[1] for c in SUMMARY) + " |",
-             "|---|---|---|" + "---|" * len(SUMMARY)]
+    lines = ["| variant | docked per seed | docked, pooled [95 % CI] | collisions | " + " | ".join(c[1] for c in SUMMARY)
+             + " |", "|---|---|---|---|" + "---|" * len(SUMMARY)]
     for name, s in summaries.items():
         per_seed = ", ".join(f"{k}/{s['episodes'][seed]}" for seed, k in s["docked"].items())
         lo, hi = s["pooled_interval"]
@@ -282,7 +284,8 @@ def table(summaries: dict[str, dict]) -> str:
             m = s[key]
             cell = "NA" if m["mean"] is None else f"{fmt.format(m['mean'])} ± {fmt.format(m['std'])}"
             cells.append(cell if m["seeds"] in (0, len(s["docked"])) else f"{cell} ({m['seeds']} seeds)")
-        lines.append(f"| {name} | {per_seed} | {s['pooled_rate']:.0%} [{lo:.0%}, {hi:.0%}] | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | {per_seed} | {s['pooled_rate']:.0%} [{lo:.0%}, {hi:.0%}] | "
+                     f"{s['collisions']}/{sum(s['episodes'].values())} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
