@@ -97,7 +97,7 @@ def _check_reachable(address: str) -> None:
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
     except OSError as e:
-        raise BackendUnavailable(f"nothing answers at --ray-address {address} within {CONNECT_TIMEOUT_S:g} s "
+        raise BackendUnavailable(f"nothing answers there within {CONNECT_TIMEOUT_S:g} s "
                                  f"({e.strerror or e}); is `ray start --head` running there?") from None
 
 
