@@ -233,9 +233,7 @@ def pack_dir(root: Path, entries: Sequence[str] | None = None) -> bytes:
     """`root` (or only its `entries` that exist) as an uncompressed tar."""
     buffer = io.BytesIO()
     with tarfile.open(fileobj=buffer, mode="w") as tar:
-        if entries is None:
-            tar.add(root, arcname=".")
-        for name in entries or ():
+        for name in ["."] if entries is None else entries:
             if (root / name).exists():
                 tar.add(root / name, arcname=name)
     return buffer.getvalue()
@@ -305,6 +303,7 @@ class local_cluster:
         ray = import_ray()
         if ray.is_initialized():
             ray.shutdown()
+            _SHIPPED.clear()  # its object refs died with that Ray
         self.cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": self.cpus, "include_dashboard": False},
                                enable_token_auth=False)
         for _ in range(self.nodes - 1):

@@ -54,13 +54,18 @@ def checkpoint(tiny_dataset, tmp_path_factory):
     return train_dir / "checkpoints" / "last" / "pretrained_model"
 
 
-def running(task: str) -> list[int]:
-    """Pids of the Ray workers whose process title says they run `task` now."""
+def pids_where(cmdline_matches) -> list[int]:
+    """Pids of the processes whose command line (bytes) `cmdline_matches`."""
     pids = []
     for proc in Path("/proc").iterdir():
         try:
-            if proc.name.isdigit() and (proc / "cmdline").read_bytes().startswith(f"ray::{task}".encode()):
+            if proc.name.isdigit() and cmdline_matches((proc / "cmdline").read_bytes()):
                 pids.append(int(proc.name))
         except OSError:
             continue
     return pids
+
+
+def running(task: str) -> list[int]:
+    """Pids of the Ray workers whose process title says they run `task` now."""
+    return pids_where(lambda cmdline: cmdline.startswith(f"ray::{task}".encode()))

@@ -155,10 +155,15 @@ def check_settings(run_dir: Path, settings: dict) -> None:
     write_atomic(record, json.dumps(settings, indent=1))
 
 
+def run_config(variant: Variant, args) -> Path:
+    """The lerobot-train config a variant trains from: its own preset, else the base config."""
+    return preset_path(variant.config) if variant.config else args.config_path
+
+
 def run_settings(name: str, variant: Variant, seed: int, args) -> dict:
     """What run.json records of a training run (its config's content, not its path)."""
-    config = preset_path(variant.config) if variant.config else args.config_path
-    return {"variant": name, "overrides": variant.overrides, "config": json.loads(config.read_text()), "seed": seed,
+    return {"variant": name, "overrides": variant.overrides, "config": json.loads(run_config(variant, args).read_text()),
+            "seed": seed,
             "steps": args.steps, "recipe": args.recipe, "device": args.device, "dataset": args.dataset}
 
 
@@ -169,7 +174,7 @@ def run_checkpoint(run_dir: Path, args) -> Path:
 
 def train_run(name: str, variant: Variant, seed: int, args, run_dir: Path, stage: Stages) -> Path:
     """Copy the dataset, lerobot-train the variant, run the DAgger rounds; the final checkpoint."""
-    config = preset_path(variant.config) if variant.config else args.config_path
+    config = run_config(variant, args)
     check_settings(run_dir, run_settings(name, variant, seed, args))
     dataset = run_dir / "dataset"
     if not (dataset / "meta" / "info.json").is_file():
@@ -325,7 +330,7 @@ def trained_on_ray(args, out: Path, trained: list[str], base: Variant, scored) -
     keys, tasks = [], []
     for name in trained:
         variant = args.variants.get(name, base)
-        config = (preset_path(variant.config) if variant.config else args.config_path).read_text()
+        config = run_config(variant, args).read_text()
         for seed in args.seeds:
             run_dir = out / slug(name) / f"seed_{seed}"
             check_settings(run_dir, run_settings(name, variant, seed, args))  # a rerun with others: refused here

@@ -100,12 +100,12 @@ def _run_group(env, controller, protocol: Protocol, episode_steps: int, episodes
 
 
 def _rollouts(name: str, checkpoint: Path | None, digest: str | None, protocol: Protocol, episode_steps: int,
-              episodes: list[Episode], batch_size: int, workers: int, backend: str, ray_address: str | None):
+              episodes: list[Episode], env, batch_size: int, workers: int, backend: str, ray_address: str | None):
     """(episode, trajectory) as each finishes. A learned policy steps `batch_size` envs at once;
     here in this process on the local backend, else in tasks of `backend` (`parallel.run_tasks`,
     at most `workers` at a time: one batch or one episode a task, the checkpoint shipped to Ray's
-    workers; on Ctrl-C or a failed task the finished episodes are saved, the rest dropped)."""
-    env = protocol.make_env(episode_steps)
+    workers; on Ctrl-C or a failed task the finished episodes are saved, the rest dropped). `env`:
+    the protocol's, for the controller built here."""
     controller = make_controller(name, env, checkpoint)
     group = batch_size if hasattr(controller, "act_batch") else 1
     groups = [episodes[i:i + group] for i in range(0, len(episodes), group)]
@@ -134,12 +134,13 @@ def evaluate(name: str, checkpoint: Path | None, protocol: Protocol, out: Path, 
     keys = {i: settings_digest(s) for i, s in settings.items()}
     todo = [e for e in protocol.episodes if keys[e.index] not in done]
     if todo:
-        task = metrics.DockingTask.from_env(protocol.make_env(episode_steps))
+        env = protocol.make_env(episode_steps)
+        task = metrics.DockingTask.from_env(env)
         bar = tqdm(total=len(protocol.episodes), initial=len(protocol.episodes) - len(todo),
                    desc=f"{protocol.name}: {row_label(name, protocol.env_kwargs.get('safety_filter', 'none'))}",
                    unit="ep")
-        finished = _rollouts(name, checkpoint, digest, protocol, episode_steps, todo, batch_size, workers, backend,
-                             ray_address)
+        finished = _rollouts(name, checkpoint, digest, protocol, episode_steps, todo, env, batch_size, workers,
+                             backend, ray_address)
         for episode, traj in finished:
             key = keys[episode.index]
             done[key] = save_episode(out, key, settings[episode.index], traj, task)

@@ -202,6 +202,14 @@ def main(argv=None) -> None:
 
     torch.set_num_threads(1)
     args = parse_args(argv)
+    try:
+        run(args)
+    except (parallel.WorkerLost, parallel.BackendUnavailable) as e:
+        sys.exit(f"ilsrd-sweep: error: {e}; the finished episodes are saved, rerun the same command to resume")
+
+
+def run(args: argparse.Namespace) -> None:
+    """Every sweep's points into ``args.output_dir``, then sweep.md, sweep.json and the figures."""
     out = args.output_dir
     create_output_dir(out, "ilsrd-sweep")
     try:
@@ -224,12 +232,8 @@ def main(argv=None) -> None:
             for level in sweep.levels:
                 protocol = with_safety_filter(sweep.protocol(level, episodes), mode)
                 print(f"[sweep] {name} = {level:g}: {label}", file=sys.stderr, flush=True)
-                try:
-                    rows = evaluate(controller, args.checkpoints.get(controller), protocol, out, args.episode_steps,
-                                    args.batch_size, done, args.workers, args.backend, args.ray_address)
-                except (parallel.WorkerLost, parallel.BackendUnavailable) as e:
-                    sys.exit(f"ilsrd-sweep: error: {e}; the finished episodes are saved, rerun the same command "
-                             "to resume")
+                rows = evaluate(controller, args.checkpoints.get(controller), protocol, out, args.episode_steps,
+                                args.batch_size, done, args.workers, args.backend, args.ray_address)
                 summaries[label][level] = point_summary(rows)
         plot(sweep, summaries, out / f"fig_{name}.png", f"{name}: {args.episodes} episodes per point")
         sections.append(f"## `{name}`\n\n{table(sweep, summaries)}\n\n![{name}](fig_{name}.png)\n")
