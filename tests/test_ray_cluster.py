@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import ray
 
-from conftest import BIN, ENV, REPO, running
+from conftest import BIN, ENV, REPO, pids_where, running
 from lerobot_ilsrd import parallel
 from lerobot_ilsrd.benchmark import ablation, sweep
 from lerobot_ilsrd.benchmark import run as bench
@@ -105,14 +105,7 @@ def test_cpus_per_run_below_one_is_refused(tiny_dataset, capsys):
 
 def ray_processes(temp_dir: Path) -> list[int]:
     """Pids of the processes whose command line names `temp_dir` (a `ray start --temp-dir`'s)."""
-    pids = []
-    for proc in Path("/proc").iterdir():
-        try:
-            if proc.name.isdigit() and str(temp_dir).encode() in (proc / "cmdline").read_bytes():
-                pids.append(int(proc.name))
-        except OSError:
-            continue
-    return pids
+    return pids_where(lambda cmdline: str(temp_dir).encode() in cmdline)
 
 
 def test_ray_address_reaches_a_ray_start_head(tmp_path):
@@ -235,18 +228,29 @@ def test_a_stage_failing_on_a_node_names_its_log_here(cluster, tiny_dataset, tmp
 
 
 def test_a_lost_node_ends_the_benchmark_clearly_and_a_rerun_completes_once(cluster, tmp_path):
-    """The worker node removed while its episode runs: a WorkerLost naming it, the finished
-    episodes kept; the rerun on the node left computes only the rest, each episode once, equal to
-    the local backend's."""
-    protocol = make_protocol("heldout", episodes=6, seed=VALIDATION_SEED)
+    """The worker node removed while an episode runs on it, once the first episode is saved: a
+    WorkerLost naming it, the finished episodes kept; the rerun on the node left computes only
+    the rest, each episode once, equal to the local backend's."""
+    EPISODES = 12
+    protocol = make_protocol("heldout", episodes=EPISODES, seed=VALIDATION_SEED)
     out = tmp_path / "bench"
     out.mkdir()
     log = out / bench.EPISODES_FILE
     [node] = cluster.worker_nodes()
+    raylet = node.all_processes["raylet"][0].process.pid  # that node's workers are its raylet's children
+
+    def parent(pid: int) -> int | None:
+        try:
+            return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except OSError:  # ended meanwhile
+            return None
+
+    def running_there() -> list[int]:
+        return [pid for pid in running("_episodes_in_worker") if parent(pid) == raylet]
 
     def remove_after_first_episode():
-        while not (log.is_file() and log.read_text().count("\n") >= 1):
-            time.sleep(0.01)
+        while not (log.is_file() and log.read_text().count("\n") >= 1 and running_there()):
+            time.sleep(0.005)
         cluster.remove_node(node)
 
     remover = threading.Thread(target=remove_after_first_episode, daemon=True)
@@ -254,10 +258,10 @@ def test_a_lost_node_ends_the_benchmark_clearly_and_a_rerun_completes_once(clust
     with pytest.raises(parallel.WorkerLost, match="a Ray worker died"):
         bench.evaluate("pid", None, protocol, out, 2500, 1, {}, workers=2, backend="ray")
     remover.join(timeout=60)
-    assert 1 <= len(bench.load_done(out)) < 6
+    assert 1 <= len(bench.load_done(out)) < EPISODES
     rows = bench.evaluate("pid", None, protocol, out, 2500, 1, bench.load_done(out), workers=2, backend="ray")
     keys = [json.loads(line)["key"] for line in log.read_text().splitlines()]
-    assert len(keys) == len(set(keys)) == 6 and {r["key"] for r in rows} == set(keys)
+    assert len(keys) == len(set(keys)) == EPISODES and {r["key"] for r in rows} == set(keys)
     here = bench.evaluate("pid", None, protocol, tmp_path / "local", 2500, 1, {}, workers=1)
     assert [r["metrics"] for r in rows] == [r["metrics"] for r in here]
 
