@@ -196,3 +196,16 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
     return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def mcnemar(a: list[bool], b: list[bool]) -> dict:
+    """Paired comparison of two controllers' outcomes on the same episodes (`a[i]`, `b[i]`: docked
+    on episode i): ``better`` (b docked, a did not), ``worse`` (a docked, b did not) and the exact
+    two-sided McNemar p-value, the binomial test of ``better`` among the discordant pairs."""
+    if len(a) != len(b):
+        raise ValueError(f"paired outcomes need the same episodes, got {len(a)} and {len(b)}")
+    better = sum(bool(y) and not x for x, y in zip(a, b))
+    worse = sum(bool(x) and not y for x, y in zip(a, b))
+    n, k = better + worse, min(better, worse)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
+    return {"better": better, "worse": worse, "p": min(1.0, 2 * tail)}

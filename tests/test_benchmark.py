@@ -131,6 +131,53 @@ def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset,
     assert again.returncode != 0 and "made with other steps" in again.stderr  # never mixed with the 2-step one
 
 
+def test_ablation_history_variant_on_validation_seeds_and_randomised_plants(tiny_dataset, tmp_path):
+    """A choice's ablation: the history variant (named only) beside the base, scored on
+    validation seeds on plants drawn per episode, each compared with the base on the same
+    episodes (McNemar); the history run trains with history_steps through lerobot-train."""
+    from conftest import BIN, REPO, run
+
+    from lerobot_ilsrd.benchmark import ablation
+    from lerobot_ilsrd.benchmark.run import load_done
+
+    history = f"IL-SRD + history ({ablation.HISTORY_STEPS} steps)"
+    out = tmp_path / "abl"
+    run([BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, "--repo-id", REPO, "--variants",
+         f"IL-SRD (ours),{history}", "--seeds", "7", "--steps", "2", "--dagger-rounds", "0", "--episodes", "2",
+         "--episode-steps", "30", "--seed", "100000", "--randomize", "mass_factor=1.4:1.5", "--output-dir", out],
+        cwd=tmp_path)
+    text = (out / "ablation.md").read_text()
+    assert "validation seeds 100000-100001" in text and '{"mass_factor": [1.4, 1.5]}' in text
+    row = next(line for line in text.splitlines() if line.startswith(f"| {history} |"))
+    assert "(p = " in row.split("|")[-2]  # the last cell: against the base
+    assert next(line for line in text.splitlines() if line.startswith("| IL-SRD (ours) |")).endswith("| — |")
+    run_dir = out / ablation.slug(history) / "seed_7"
+    cfg = json.loads((run_dir / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert cfg["history_steps"] == ablation.HISTORY_STEPS
+    rows = list(load_done(run_dir).values())
+    assert len(rows) == 2 and {r["seed"] for r in rows} == {100_000, 100_001}
+    assert all(r["env_kwargs"] == {"randomize": {"mass_factor": [1.4, 1.5]}} for r in rows)
+    paired = json.loads((out / "ablation.json").read_text())["paired_with_base"][history]
+    assert paired["better"] + paired["worse"] <= 2 and 0 < paired["p"] <= 1
+
+
+def test_ablation_seeds_and_variants_are_checked(tiny_dataset, capsys):
+    from lerobot_ilsrd.benchmark import ablation
+
+    base = ["--dataset-root", str(tiny_dataset)]
+    assert all(v.in_default for v in ablation.parse_args(base).variants.values())
+    assert not any("history" in name for name in ablation.parse_args(base).variants)
+    assert ablation.parse_args(base).seed_role == "test"
+    assert ablation.parse_args(base + ["--seed", "100000"]).seed_role == "validation"
+    for argv, match in ((["--seed", "0"], "--seed 0 with 20 episode(s) leaves the test seed range"),
+                        (["--seed", "199990"], "leaves the validation seed range"),
+                        (["--randomize", "mass_factor=2:1"], "--randomize: "),
+                        (["--randomize", "gain=1:2"], "--randomize: ")):
+        with pytest.raises(SystemExit):
+            ablation.parse_args(base + argv)
+        assert match in capsys.readouterr().err
+
+
 def test_ablation_stage_failure_with_parallel_runs_names_its_log(tiny_dataset, tmp_path):
     """A training that fails while another runs beside it (Vanilla BC, from its own preset, for
     100k steps) ends the command with an error naming the failed stage's log, and the other

@@ -34,9 +34,13 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
     assert "docked at the end" in report and "300000–300000" in report
     rounds = json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]
     assert [r["round"] for r in rounds] == [0, 1] and (out / "benchmark" / "fig_heldout.png").is_file()
+    assert all(r["collisions"] in (0, 1) for r in rounds)  # DAgger's score counts collisions, on the recording's plants
+    assert "plants drawn from the recording ranges" in report and "| collisions with the chief |" in report
     assert json.loads((out / "lerobot_eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
     recording = json.loads((out / "dataset" / "meta" / "ilsrd_recording.json").read_text())  # the robust flags arrived
     assert recording["randomize"] and recording["dart_sigma"] == 0.05
+    validation = [json.loads(line) for line in (out / "dagger" / "validation" / "episodes.jsonl").read_text().splitlines()]
+    assert validation and all(r["env_kwargs"] == {"randomize": recording["randomize"]} for r in validation)
 
     again = demo(out)  # finished stages are skipped
     assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 6

@@ -124,3 +124,18 @@ def test_wilson_interval_matches_published_values():
     assert np.allclose(wilson_interval(10, 20), (0.2993, 0.7007), atol=1e-4)
     assert np.allclose(wilson_interval(20, 20), (0.8389, 1.0), atol=1e-4)
     assert all(np.isnan(wilson_interval(0, 0)))
+
+
+def test_mcnemar_is_the_exact_binomial_test_of_the_discordant_pairs():
+    from lerobot_ilsrd.envs.metrics import mcnemar
+
+    a = [True] * 18 + [False] * 3 + [True] * 5
+    b = [False] * 18 + [True] * 3 + [True] * 5
+    out = mcnemar(a, b)
+    assert (out["better"], out["worse"]) == (3, 18)
+    assert out["p"] == pytest.approx(0.001490, abs=1e-6)  # R: binom.test(3, 21)$p.value
+    assert mcnemar([True, False], [False, True])["p"] == 1.0
+    assert mcnemar([True] * 4, [True] * 4) == {"better": 0, "worse": 0, "p": 1.0}
+    assert mcnemar([False] * 6, [True] * 6)["p"] == pytest.approx(2 / 2 ** 6)
+    with pytest.raises(ValueError, match="same episodes"):
+        mcnemar([True], [True, False])

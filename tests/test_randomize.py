@@ -322,3 +322,21 @@ def test_dagger_labels_segments_on_their_rollouts_plants(tmp_path):
     for meta, (_, _, state, plant) in zip(rec.recorded_episodes(root), visited):
         assert meta["expert"] == "mpc_privileged" and meta["plant"] == plant and meta["length"] == 8
         assert np.allclose(meta["initial_state"], state)
+
+
+def test_dagger_validation_flies_the_rollouts_plants_and_counts_collisions(checkpoint, tmp_path):
+    """With randomised labelling, DAgger's per-round score draws each validation episode's plant
+    from the same ranges (its rows keyed apart from the nominal score's), and counts collisions."""
+    from lerobot_ilsrd.benchmark.run import load_done
+    from lerobot_ilsrd.workflows import dagger
+
+    ranges = {"mass_factor": [1.5, 1.6]}
+    nominal = dagger.validation_score(checkpoint, 100_000, 2, 20, tmp_path / "nominal")
+    randomised = dagger.validation_score(checkpoint, 100_000, 2, 20, tmp_path / "randomised", ranges)
+    assert set(nominal) == set(randomised) == {"success_rate", "collisions", "ttp", "trp"}
+    assert 0 <= randomised["collisions"] <= 2
+    rows = list(load_done(tmp_path / "randomised").values())
+    assert len(rows) == 2 and all(r["env_kwargs"] == {"randomize": ranges} for r in rows)
+    assert not set(load_done(tmp_path / "nominal")) & set(load_done(tmp_path / "randomised"))
+    by_seed = {r["seed"]: r["metrics"]["ttp"] for r in load_done(tmp_path / "nominal").values()}
+    assert all(r["metrics"]["ttp"] != by_seed[r["seed"]] for r in rows)  # same starts, other plants

@@ -9,7 +9,14 @@ Variants (`PRESETS[--preset]`):
 * inference-time: the base variant's final checkpoint of each seed with its aggregation rule
   changed in ``config.json`` — without temporal aggregation (chunks executed open loop) and the
   other sign of κ (the paper's oldest-first exp(−i/horizon) against the CPU preset's newest-first
-  κ = −0.1) — the same weights, another rule at run time.
+  κ = −0.1) — the same weights, another rule at run time;
+* named only (not in the default set, not a row of the paper's Table 4): IL-SRD conditioned on its
+  last `HISTORY_STEPS` steps (``history_steps``), trained as the base.
+
+Scored on test seeds (reported numbers) or, for a choice, on validation seeds (``--seed`` in
+that range); ``--randomize`` flies every episode on a plant drawn from its seed (the env's
+``randomize``). Each variant is also compared with the base on the same episodes (paired by
+training seed and episode: McNemar's exact test).
 
 Per variant and seed, in ``<output-dir>/<variant>/seed_<s>/``: ``run.json`` (the settings it
 was run with: a rerun with others is refused), ``dataset/`` (a copy of ``--dataset-root`` that
@@ -39,7 +46,7 @@ import sys
 import tempfile
 import threading
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -47,6 +54,7 @@ import numpy as np
 
 from .. import parallel
 from ..controllers.registry import controller_for_checkpoint
+from ..dataset_tools import record as rec
 from ..dataset_tools import seeds
 from ..dataset_tools.provenance import checkpoint_digest, dataset_digest, write_atomic
 from ..envs import metrics
@@ -59,6 +67,7 @@ from .protocols import HELDOUT_SEED, make_protocol
 from .run import evaluate, load_done
 
 BASE = "IL-SRD (ours)"
+HISTORY_STEPS = 20  # the history variant's past steps (2 s at dt = 0.1 s): issue 21's "can tell plants apart"
 # What a training run's Ray task takes with it and brings back: the rest of its folder is the evaluation's.
 RUN_ENTRIES = ("run.json", "dataset", "train", "dagger", "train.log", "dagger.log")
 RUN_RETRIES = 2  # Ray runs a training task lost with its worker or node again, up to this many times
@@ -72,6 +81,7 @@ class Variant:
     overrides: dict = field(default_factory=dict)
     config: str | None = None
     inference_only: bool = False
+    in_default: bool = True  # False: run only when --variants names it (not a row of the paper's Table 4)
 
 
 def _preset(chunks: tuple[int, ...], base_chunk: int, other_kappa: tuple[str, float | None]) -> dict[str, Variant]:
@@ -86,6 +96,7 @@ def _preset(chunks: tuple[int, ...], base_chunk: int, other_kappa: tuple[str, fl
                                             inference_only=True),
         kappa_name: Variant({"aggregation_coeff": kappa}, inference_only=True),
         "Vanilla BC + DAgger": Variant(config="vanilla_bc_cpu"),
+        f"IL-SRD + history ({HISTORY_STEPS} steps)": Variant({"history_steps": HISTORY_STEPS}, in_default=False),
     }
 
 
@@ -278,9 +289,19 @@ def variant_summary(per_seed: dict[int, list[dict]]) -> dict:
     return out
 
 
-def table(summaries: dict[str, dict]) -> str:
+def paired_with_base(results: dict[str, dict[int, list[dict]]]) -> dict[str, dict]:
+    """Each variant against the base on the same episodes (same training seed, same episode):
+    `metrics.mcnemar` of docking; empty without the base's rows."""
+    if results.get(BASE) is None:
+        return {}
+    docked = {name: [m["success"] for s in sorted(per_seed) for m in per_seed[s]] for name, per_seed in results.items()}
+    return {name: metrics.mcnemar(docked[BASE], d) for name, d in docked.items() if name != BASE}
+
+
+def table(summaries: dict[str, dict], paired: dict[str, dict] | None = None) -> str:
+    paired = paired or {}
     lines = ["| variant | docked per seed | docked, pooled [95 % CI] | collisions | " + " | ".join(c[1] for c in SUMMARY)
-             + " |", "|---|---|---|---|" + "---|" * len(SUMMARY)]
+             + " | vs the base: better, worse (McNemar p) |", "|---|---|---|---|" + "---|" * (len(SUMMARY) + 1)]
     for name, s in summaries.items():
         per_seed = ", ".join(f"{k}/{s['episodes'][seed]}" for seed, k in s["docked"].items())
         lo, hi = s["pooled_interval"]
@@ -289,8 +310,10 @@ def table(summaries: dict[str, dict]) -> str:
             m = s[key]
             cell = "NA" if m["mean"] is None else f"{fmt.format(m['mean'])} ± {fmt.format(m['std'])}"
             cells.append(cell if m["seeds"] in (0, len(s["docked"])) else f"{cell} ({m['seeds']} seeds)")
+        vs = paired.get(name)
+        versus = "—" if vs is None else f"{vs['better']}, {vs['worse']} (p = {vs['p']:.2g})"
         lines.append(f"| {name} | {per_seed} | {s['pooled_rate']:.0%} [{lo:.0%}, {hi:.0%}] | "
-                     f"{s['collisions']}/{sum(s['episodes'].values())} | " + " | ".join(cells) + " |")
+                     f"{s['collisions']}/{sum(s['episodes'].values())} | " + " | ".join(cells) + f" | {versus} |")
     return "\n".join(lines)
 
 
@@ -375,7 +398,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=64, help="DAgger fine-tunes' batch size")
     p.add_argument("--protocol", choices=("heldout", "paper"), default="heldout")
     p.add_argument("--episodes", type=int, default=20, help="heldout: episodes per run")
-    p.add_argument("--seed", type=int, default=HELDOUT_SEED, help="heldout: first seed (the test range)")
+    p.add_argument("--seed", type=int, default=HELDOUT_SEED,
+                   help="heldout: first seed, in the test range (reported numbers) or the validation range (choices)")
+    p.add_argument("--randomize", nargs="+", default=None, metavar="PRESET|KEY=LO:HI",
+                   help="score on per-episode plants drawn from these ranges (as ilsrd-record's --randomize)")
     p.add_argument("--runs", type=int, default=1, help="paper protocol: runs per start state")
     p.add_argument("--initial-states", type=int, default=5, help="paper protocol: start states")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -406,6 +432,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         if unknown or not wanted:
             p.error(f"--variants: unknown {unknown}; the {args.preset} preset has {list(variants)}")
         variants = {v: variants[v] for v in wanted}
+    else:
+        variants = {n: v for n, v in variants.items() if v.in_default}
     args.variants = variants
     try:
         args.seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -423,10 +451,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     if not (np.isfinite(args.dagger_decay_lr) and args.dagger_decay_lr >= 0):
         p.error(f"--dagger-decay-lr must be finite and >= 0, got {args.dagger_decay_lr}")
     if args.protocol == "heldout":
+        args.seed_role = "validation" if seeds.role_of(args.seed) == "validation" else "test"
         try:
-            seeds.check("test", args.seed, args.episodes)
+            seeds.check(args.seed_role, args.seed, args.episodes)
         except ValueError as e:
             p.error(str(e))
+    try:
+        args.randomize = rec.parse_randomize(args.randomize) if args.randomize else None
+    except ValueError as e:
+        p.error(f"--randomize: {e}")
     if not (args.dataset_root / "meta" / "info.json").is_file():
         p.error(f"--dataset-root {args.dataset_root} is not a LeRobot dataset (no meta/info.json)")
     args.dataset = dataset_digest(args.dataset_root)
@@ -443,6 +476,8 @@ def main(argv=None) -> None:
     out = create_output_dir(args.output_dir.resolve(), "ilsrd-ablation")
     protocol = make_protocol(args.protocol, initial_states=args.initial_states, runs=args.runs, episodes=args.episodes,
                              seed=args.seed)
+    if args.randomize:
+        protocol = replace(protocol, env_kwargs={**protocol.env_kwargs, "randomize": args.randomize})
     base = PRESETS[args.preset][BASE]
     inference = [n for n in args.variants if args.variants[n].inference_only]
     trained = [n for n in args.variants if n not in inference]
@@ -476,17 +511,20 @@ def main(argv=None) -> None:
         sys.exit(f"ilsrd-ablation: error: {e}; the finished runs are saved, rerun the same command to resume")
     results = {n: {s: runs[n, s][1] for s in args.seeds} for n in args.variants}
     summaries = {name: variant_summary(results[name]) for name in args.variants}
-    what = (f"{args.episodes} held-out episodes (seeds {args.seed}-{args.seed + args.episodes - 1})"
+    paired = paired_with_base(results)
+    what = (f"{args.episodes} held-out episodes ({args.seed_role} seeds {args.seed}-{args.seed + args.episodes - 1})"
             if args.protocol == "heldout" else f"the paper protocol ({args.initial_states} starts × {args.runs} runs)")
+    what += f" on plants drawn per episode from `{json.dumps(args.randomize)}`" if args.randomize else " (nominal plant)"
     text = (f"# Ablation ({args.preset} preset)\n\nGenerated {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. Each "
             f"trained variant: {args.steps} lerobot-train steps, then {args.dagger_rounds} DAgger rounds "
             f"(`{json.dumps(args.recipe)}`), training seeds {args.seeds}; scored on {what} of {args.episode_steps} "
             f"steps, docked judged at the final state; metrics are mean ± std over the seeds' means. Inference-time "
-            f"variants reuse the {BASE} checkpoints.\n\n{table(summaries)}\n")
+            f"variants reuse the {BASE} checkpoints.\n\n{table(summaries, paired)}\n")
     write_atomic(out / "ablation.md", text)
     write_atomic(out / "ablation.json", json.dumps({"settings": {k: str(v) if isinstance(v, Path) else v for k, v in
                                                                  vars(args).items() if k != "variants"},
-                                                    "variants": list(args.variants), "summaries": summaries}, indent=1))
+                                                    "variants": list(args.variants), "summaries": summaries,
+                                                    "paired_with_base": paired}, indent=1))
     print(text)
 
 

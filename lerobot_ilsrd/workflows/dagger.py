@@ -110,20 +110,25 @@ def segment_jobs(states: list[tuple[int, int, np.ndarray, dict]], round_: int, p
             for seed, t, state, plant in states]
 
 
-def validation_score(checkpoint: Path, first_seed: int, episodes: int, steps: int, out: Path) -> dict:
-    """Closed-loop docking (final state) of the checkpoint on `episodes` held-out seeds from
-    `first_seed`, through the benchmark's heldout protocol (all episodes stepped together; rows
-    and trajectories kept in `out`, keyed by the checkpoint's digest, so a rerun reuses them)."""
+def validation_score(checkpoint: Path, first_seed: int, episodes: int, steps: int, out: Path,
+                     randomize: dict | None = None) -> dict:
+    """Closed-loop docking (final state) and collisions with the chief of the checkpoint on
+    `episodes` held-out seeds from `first_seed`, through the benchmark's heldout protocol, on
+    plants drawn from `randomize` if given (the rollouts' ranges; all episodes stepped together;
+    rows and trajectories kept in `out`, keyed by the checkpoint's digest, so a rerun reuses them)."""
     from ..controllers.registry import controller_for_checkpoint
     from ..benchmark.protocols import make_protocol
     from ..benchmark.run import evaluate, load_done
     from ..envs import metrics
 
     protocol = make_protocol("heldout", episodes=episodes, seed=first_seed)
+    if randomize:
+        protocol = replace(protocol, env_kwargs={"randomize": randomize})
     out.mkdir(parents=True, exist_ok=True)
     rows = evaluate(controller_for_checkpoint(checkpoint), checkpoint, protocol, out, steps, episodes, load_done(out))
     summary = metrics.summarize([r["metrics"] for r in rows])
-    return {"success_rate": summary["success_rate"], "ttp": summary["ttp"]["mean"], "trp": summary["trp"]["mean"]}
+    return {"success_rate": summary["success_rate"], "collisions": sum(bool(r["metrics"].get("collided")) for r in rows),
+            "ttp": summary["ttp"]["mean"], "trp": summary["trp"]["mean"]}
 
 
 def fine_tune(checkpoint: Path, repo_id: str, root: Path, out: Path, steps: int, batch_size: int, device: str,
@@ -182,12 +187,14 @@ def run(args: argparse.Namespace, state: dict) -> list[dict]:
                      json.dumps({**state, "rounds": [rounds[k] for k in sorted(rounds)]}, indent=2))
 
     def evaluate(entry: dict, checkpoint: Path) -> None:
-        if args.eval_episodes and "success_rate" not in entry:
+        if args.eval_episodes and "collisions" not in entry:  # (scores written before collisions were counted: again)
             entry.update(validation_score(checkpoint, args.eval_seed, args.eval_episodes, args.eval_steps,
-                                          args.output_dir / "validation"))
+                                          args.output_dir / "validation", settings.randomize))
             save()
         if args.eval_episodes:
-            print(f"round {entry['round']}: docking rate {entry['success_rate']:.0%}", flush=True)
+            plants = "randomised plants" if settings.randomize else "nominal plant"
+            print(f"round {entry['round']}: docking rate {entry['success_rate']:.0%}, {entry['collisions']} of "
+                  f"{args.eval_episodes} collided with the chief (validation, {plants})", flush=True)
 
     save()  # first thing: a killed run's round folders are then always explained by its dagger.json
     checkpoint, digest = args.policy_path, state["settings"]["policy_path"]

@@ -13,7 +13,8 @@
 
 The robust recipe (`make demo-robust`: `--randomize`, `--expert mpc_privileged`, `--dart-sigma`)
 records and labels on per-episode randomised plants, with the MPC planning on each episode's true
-plant and DART noise on the executed actions; its evaluation stages are the nominal ones.
+plant and DART noise on the executed actions; DAgger's per-round score flies those plants too,
+and the test stages (lerobot-eval, the benchmark) the nominal one.
 
 Seeds (see `dataset_tools.seeds`): recording, coverage, DAgger rollouts, validation (DAgger's
 per-round score) and test (the reported numbers) ranges are disjoint. Every stage's output is
@@ -137,9 +138,12 @@ def write_report(out: Path, args, stages: Stages) -> str:
     lines += [f"| **total** | **{sum(times.values()) / 60:.1f}** |", "",
               "Measured by the demo's own stage timer (stages run in earlier, interrupted invocations count with "
               "the time of the run that finished them).", "",
-              f"## DAgger rounds (docked at the end, validation seeds {val})", "",
-              "| round | expert segments | docked | mean terminal position error (m) |", "|---|---|---|---|"]
-    lines += [f"| {r['round']} | {r.get('segments', '—')} | {r['success_rate']:.0%} | {r['ttp']:.3f} |"
+              f"## DAgger rounds (docked at the end, validation seeds {val}, "
+              f"{'plants drawn from the recording ranges' if args.randomize else 'nominal plant'})", "",
+              "| round | expert segments | docked | collisions with the chief | mean terminal position error (m) |",
+              "|---|---|---|---|---|"]
+    lines += [f"| {r['round']} | {r.get('segments', '—')} | {r['success_rate']:.0%} | "
+              f"{r.get('collisions', '—')}/{args.validation_episodes} | {r['ttp']:.3f} |"
               for r in dagger if "success_rate" in r]
     body = (out / "benchmark" / "report.md").read_text().replace("](fig_", "](benchmark/fig_")
     lines += ["", "## Benchmark (test seeds)", "", body.split("\n", 1)[1].strip()]
