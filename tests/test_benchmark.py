@@ -178,6 +178,34 @@ def test_ablation_seeds_and_variants_are_checked(tiny_dataset, capsys):
         assert match in capsys.readouterr().err
 
 
+def test_paired_matches_episodes_across_folders_and_tests_them(tmp_path, capsys):
+    """ilsrd-paired on real benchmark folders: two controllers' rows matched episode by episode
+    (only shared episodes), counted per env setting and tested with McNemar."""
+    from lerobot_ilsrd.benchmark import paired
+
+    common = ["--protocols", "heldout,disturbed", "--initial-states", "1", "--runs", "2", "--episode-steps", "30"]
+    bench.main(["--controllers", "pd,pid", "--episodes", "3", *common, "--output-dir", str(tmp_path / "both")])
+    bench.main(["--controllers", "pid", "--episodes", "2", *common, "--output-dir", str(tmp_path / "pid")])
+    capsys.readouterr()
+    results = paired.compare([tmp_path / "both"], [tmp_path / "pid"], ("pd", None))
+    heldout, disturbed = results["{}"], next(v for k, v in results.items() if "obs_noise_std" in k)
+    assert heldout["pairs"] == 2 and disturbed["pairs"] == 2  # pid's folder has 2 of the 3 held-out seeds
+    rows = bench.load_done(tmp_path / "both")
+    pd_ok = {r["seed"]: r["metrics"]["success"] for r in rows.values() if r["controller"] == "pd" and not r["env_kwargs"]}
+    assert heldout["a_docked"] == sum(pd_ok[300_000 + i] for i in range(2))
+    assert heldout["p"] == metrics.mcnemar([pd_ok[300_000 + i] for i in range(2)], [
+        r["metrics"]["success"] for r in sorted((r for r in bench.load_done(tmp_path / "pid").values()
+                                                 if not r["env_kwargs"]), key=lambda r: r["seed"])])["p"]
+    paired.main(["--a", str(tmp_path / "both"), "--b", str(tmp_path / "pid"), "--controllers", "pd", "pid",
+                 "--names", "PD", "PID"])
+    assert "| PD: docked (collisions) | PID: docked (collisions) |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="several controllers or checkpoints"):
+        paired.main(["--a", str(tmp_path / "both"), "--b", str(tmp_path / "pid")])
+    with pytest.raises(SystemExit):
+        paired.main(["--a", str(tmp_path / "both"), "--b", str(tmp_path / "pid"), str(tmp_path)])
+    assert "need as many folders" in capsys.readouterr().err
+
+
 def test_ablation_stage_failure_with_parallel_runs_names_its_log(tiny_dataset, tmp_path):
     """A training that fails while another runs beside it (Vanilla BC, from its own preset, for
     100k steps) ends the command with an error naming the failed stage's log, and the other

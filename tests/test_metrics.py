@@ -127,13 +127,15 @@ def test_wilson_interval_matches_published_values():
 
 
 def test_mcnemar_is_the_exact_binomial_test_of_the_discordant_pairs():
+    from scipy.stats import binomtest
+
     from lerobot_ilsrd.envs.metrics import mcnemar
 
     a = [True] * 18 + [False] * 3 + [True] * 5
     b = [False] * 18 + [True] * 3 + [True] * 5
     out = mcnemar(a, b)
     assert (out["better"], out["worse"]) == (3, 18)
-    assert out["p"] == pytest.approx(0.001490, abs=1e-6)  # R: binom.test(3, 21)$p.value
+    assert out["p"] == pytest.approx(binomtest(3, 21).pvalue)
     assert mcnemar([True, False], [False, True])["p"] == 1.0
     assert mcnemar([True] * 4, [True] * 4) == {"better": 0, "worse": 0, "p": 1.0}
     assert mcnemar([False] * 6, [True] * 6)["p"] == pytest.approx(2 / 2 ** 6)
