@@ -45,6 +45,8 @@ def test_history_steps_prepend_the_past_to_the_delta_indices(kwargs, observation
 def test_a_bad_history_steps_is_refused_naming_the_field(value):
     with pytest.raises(ConfigFieldError, match="history_steps must be an integer >= 0"):
         config(history_steps=value)
+    with pytest.raises(ConfigFieldError, match="history_actions must be true or false"):
+        config(history_steps=2, history_actions=str(value))
 
 
 def test_without_history_the_policy_is_the_one_before_history_and_old_checkpoints_load(tmp_path):
@@ -74,7 +76,7 @@ def test_without_history_the_policy_is_the_one_before_history_and_old_checkpoint
     assert torch.equal(loaded.dense_chunk(s), policy.dense_chunk(s))
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"aux_state_loss_weight": 0.5}])
+@pytest.mark.parametrize("kwargs", [{}, {"aux_state_loss_weight": 0.5}, {"history_actions": False}])
 def test_training_and_closed_loop_give_the_network_the_same_history(tiny_dataset, kwargs):
     """The key oracle: the second episode's first frames as lerobot-train's batches (LeRobot's
     dataset at the policy's delta timestamps, preprocessed) and the same episode fed step by step
@@ -115,7 +117,11 @@ def test_training_and_closed_loop_give_the_network_the_same_history(tiny_dataset
         pad = trained[t][0, :, -1]
         assert torch.equal(pad, (torch.arange(K) < K - t).float())
         assert not trained[t][0, pad.bool(), :-1].any()
-        assert t == 0 or trained[t][0, ~pad.bool(), 13:19].abs().sum() > 0  # the past actions are there
+        actions = trained[t][0, ~pad.bool(), 13:19]
+        if kwargs.get("history_actions", True):
+            assert t == 0 or actions.abs().sum() > 0  # the past actions are there
+        else:
+            assert not actions.any() and (t == 0 or trained[t][0, ~pad.bool(), :13].abs().sum() > 0)  # states only
 
 
 def test_select_action_conditions_on_its_own_clipped_outputs_until_reset():

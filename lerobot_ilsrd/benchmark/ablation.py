@@ -11,7 +11,8 @@ Variants (`PRESETS[--preset]`):
   other sign of κ (the paper's oldest-first exp(−i/horizon) against the CPU preset's newest-first
   κ = −0.1) — the same weights, another rule at run time;
 * named only (not in the default set, not a row of the paper's Table 4): IL-SRD conditioned on its
-  last `HISTORY_STEPS` steps (``history_steps``), trained as the base.
+  last `HISTORY_STEPS` steps (``history_steps``: past states and actions), and on its past states
+  alone (``history_actions`` false), each trained as the base.
 
 Scored on test seeds (reported numbers) or, for a choice, on validation seeds (``--seed`` in
 that range); ``--randomize`` flies every episode on a plant drawn from its seed (the env's
@@ -97,6 +98,8 @@ def _preset(chunks: tuple[int, ...], base_chunk: int, other_kappa: tuple[str, fl
         kappa_name: Variant({"aggregation_coeff": kappa}, inference_only=True),
         "Vanilla BC + DAgger": Variant(config="vanilla_bc_cpu"),
         f"IL-SRD + history ({HISTORY_STEPS} steps)": Variant({"history_steps": HISTORY_STEPS}, in_default=False),
+        f"IL-SRD + state history ({HISTORY_STEPS} steps)": Variant(
+            {"history_steps": HISTORY_STEPS, "history_actions": False}, in_default=False),
     }
 
 

@@ -76,7 +76,10 @@ class ILSRDConfig(PreTrainedConfig):
         `observation.state` and `action`; steps before the episode's start are padded (see
         `ILSRDPolicy.history_input`). ACT's `n_obs_steps` stays 1. With execution noise
         (`ilsrd-record --dart-sigma`) the recorded states moved under the noisy executed actions,
-        not the labels the history holds.
+        not the labels the history holds. history_actions=False zeroes the past actions (in
+        training and in closed loop alike), so the history holds states only: past expert actions
+        predict the next one so well that a policy given them copies its own past actions in
+        closed loop (the "copycat" failure of behaviour cloning from histories).
     State embedding: multiscale_features adds saturating features of the error to the docking
         target at feature_scale_factors × the docking tolerances (see `StateEncoder`).
     Optimiser: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm);
@@ -88,6 +91,7 @@ class ILSRDConfig(PreTrainedConfig):
 
     n_obs_steps: int = 1
     history_steps: int = 0
+    history_actions: bool = True
     chunk_size: int = 20
     chunk_stride: int = 5
     n_action_steps: int | None = None
@@ -168,7 +172,8 @@ class ILSRDConfig(PreTrainedConfig):
             checks.integer(name, getattr(self, name), minimum=1)
         checks.integer("n_encoder_layers", self.n_encoder_layers, minimum=0)
         checks.integer("history_steps", self.history_steps, minimum=0)
-        for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "pre_norm", "use_vae"):
+        for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "pre_norm", "use_vae",
+                     "history_actions"):
             checks.boolean(name, getattr(self, name))
         if self.dim_model % self.n_heads:
             raise ValueError(f"dim_model ({self.dim_model}) must be divisible by n_heads ({self.n_heads})")

@@ -290,10 +290,12 @@ class ILSRDPolicy(PreTrainedPolicy):
         """The network's history input (B, k, 20) from the k past steps' normalised states
         (B, k, 13) and actions (B, k, 6), oldest first, their pad flags (B, k; True before the
         episode's first step) and the current normalised state (B, 13): per step the state minus
-        the current one, the action and the flag as 1.0, a pad's state and action entries 0 (so
-        whatever fills them, LeRobot's copy of the first frame or nothing, is not seen)."""
+        the current one, the action (0 with history_actions False) and the flag as 1.0, a pad's
+        state and action entries 0 (so whatever fills them, LeRobot's copy of the first frame or
+        nothing, is not seen)."""
         valid = ~is_pad.unsqueeze(-1)
-        return torch.cat([torch.where(valid, states - state.unsqueeze(1), 0.0), torch.where(valid, actions, 0.0),
+        seen = valid & self.config.history_actions
+        return torch.cat([torch.where(valid, states - state.unsqueeze(1), 0.0), torch.where(seen, actions, 0.0),
                           is_pad.unsqueeze(-1).to(states.dtype)], dim=-1)
 
     def _closed_loop_history(self, state: Tensor) -> Tensor:
