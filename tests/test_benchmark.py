@@ -188,8 +188,9 @@ def test_paired_matches_episodes_across_folders_and_tests_them(tmp_path, capsys)
     bench.main(["--controllers", "pid", "--episodes", "2", *common, "--output-dir", str(tmp_path / "pid")])
     capsys.readouterr()
     results = paired.compare([tmp_path / "both"], [tmp_path / "pid"], ("pd", None))
-    heldout, disturbed = results["{}"], next(v for k, v in results.items() if "obs_noise_std" in k)
+    heldout, disturbed = results["test", "{}"], next(v for k, v in results.items() if "obs_noise_std" in k[1])
     assert heldout["pairs"] == 2 and disturbed["pairs"] == 2  # pid's folder has 2 of the 3 held-out seeds
+    assert {role for role, _ in results} == {"test", "paper_runs"}  # seed roles never pooled
     rows = bench.load_done(tmp_path / "both")
     pd_ok = {r["seed"]: r["metrics"]["success"] for r in rows.values() if r["controller"] == "pd" and not r["env_kwargs"]}
     assert heldout["a_docked"] == sum(pd_ok[300_000 + i] for i in range(2))

@@ -4,7 +4,8 @@ Each folder holds an ``episodes.jsonl`` (an `ilsrd-ablation` run folder, an `ils
 or `ilsrd-sweep` output). ``--a`` and ``--b`` take equally many folders, paired in order (e.g.
 the two training seeds of two recipes); within a pair, episodes are matched on what decides
 their outcome apart from the controller: the env settings, the seed, the start and the length.
-Per env setting, the table gives each side's docked count and collisions with the chief, and
+Per seed role (validation or test: a choice and a reported number are never pooled) and env
+setting, the table gives each side's docked count and collisions with the chief, and
 McNemar's exact test of docking over the matched pairs (`metrics.mcnemar`): ``better`` counts
 the pairs B docked and A did not.
 """
@@ -16,6 +17,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..dataset_tools import seeds
 from ..dataset_tools.provenance import CorruptFileError
 from ..envs import metrics
 from .run import EPISODES_FILE, load_done
@@ -42,14 +44,16 @@ def rows_by_episode(folder: Path, controller: str | None) -> dict[str, dict]:
     return out
 
 
-def compare(a: list[Path], b: list[Path], controllers: tuple[str | None, str | None] = (None, None)) -> dict[str, dict]:
-    """{env settings (JSON): {pairs, a/b docked, a/b collisions, better, worse, p}} over the
-    matched episodes of each folder pair."""
-    outcomes: dict[str, tuple[list, list]] = {}
+def compare(a: list[Path], b: list[Path],
+            controllers: tuple[str | None, str | None] = (None, None)) -> dict[tuple[str, str], dict]:
+    """{(seed role, env settings as JSON): {pairs, a/b docked, a/b collisions, better, worse, p}}
+    over the matched episodes of each folder pair."""
+    outcomes: dict[tuple[str, str], tuple[list, list]] = {}
     for fa, fb in zip(a, b):
         ra, rb = rows_by_episode(fa, controllers[0]), rows_by_episode(fb, controllers[1])
         for key in sorted(ra.keys() & rb.keys()):
-            side_a, side_b = outcomes.setdefault(json.dumps(ra[key]["env_kwargs"], sort_keys=True), ([], []))
+            group = (seeds.role_of(ra[key]["seed"]), json.dumps(ra[key]["env_kwargs"], sort_keys=True))
+            side_a, side_b = outcomes.setdefault(group, ([], []))
             side_a.append(ra[key]["metrics"])
             side_b.append(rb[key]["metrics"])
     out = {}
@@ -62,12 +66,12 @@ def compare(a: list[Path], b: list[Path], controllers: tuple[str | None, str | N
     return out
 
 
-def table(results: dict[str, dict], names: tuple[str, str]) -> str:
+def table(results: dict[tuple[str, str], dict], names: tuple[str, str]) -> str:
     a, b = names
-    lines = [f"| env settings | pairs | {a}: docked (collisions) | {b}: docked (collisions) | "
-             f"{b} better, worse | McNemar p |", "|---|---|---|---|---|---|"]
-    for setting, r in results.items():
-        lines.append(f"| `{setting}` | {r['pairs']} | {r['a_docked']} ({r['a_collisions']}) | "
+    lines = [f"| seeds | env settings | pairs | {a}: docked (collisions) | {b}: docked (collisions) | "
+             f"{b} better, worse | McNemar p |", "|---|---|---|---|---|---|---|"]
+    for (role, setting), r in sorted(results.items()):
+        lines.append(f"| {role} | `{setting}` | {r['pairs']} | {r['a_docked']} ({r['a_collisions']}) | "
                      f"{r['b_docked']} ({r['b_collisions']}) | {r['better']}, {r['worse']} | {r['p']:.2g} |")
     return "\n".join(lines)
 
