@@ -26,7 +26,9 @@ DAgger grows; the original is never written), ``train/``, ``dagger/``, the evalu
 training is reused, an interrupted one is run again, DAgger and the evaluation resume on their
 own keys. ``--jobs N`` runs N runs at once. Writes ``ablation.md`` and ``ablation.json``: per
 variant the docked count of each seed, pooled with its 95 % interval, the collisions with the
-chief, and CS, SEC, ATTP, ATRP, ESR as mean ± std over the seeds' means.
+chief, CS, SEC, ATTP, ATRP, ESR as mean ± std over the seeds' means, and the paired test against
+the base. They hold the latest evaluation: the same runs scored another way (other seeds or
+plants) keep every episode in their folders, and rerunning a command rewrites its table from them.
 
 ``--backend ray`` makes each training run (its lerobot-train and DAgger stages) one Ray task
 asking for ``--cpus-per-run`` CPUs and, with ``--device cuda``, one GPU: the dataset goes to the
@@ -68,7 +70,7 @@ from .protocols import HELDOUT_SEED, make_protocol
 from .run import evaluate, load_done
 
 BASE = "IL-SRD (ours)"
-HISTORY_STEPS = 20  # the history variant's past steps (2 s at dt = 0.1 s): issue 21's "can tell plants apart"
+HISTORY_STEPS = 20  # the history variants' past steps (2 s at dt = 0.1 s)
 # What a training run's Ray task takes with it and brings back: the rest of its folder is the evaluation's.
 RUN_ENTRIES = ("run.json", "dataset", "train", "dagger", "train.log", "dagger.log")
 RUN_RETRIES = 2  # Ray runs a training task lost with its worker or node again, up to this many times
