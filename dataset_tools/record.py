@@ -40,6 +40,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import os
 import re
 import shutil
@@ -111,21 +112,33 @@ class RecordingSettings:
     randomize: dict = field(default_factory=dict)
     # DART: executed-action noise std as a fraction of the action bound (not with action_noise_std).
     dart_sigma: float = 0.0
+    # The MPC expert's clearance (m) beyond the chief's keep-out sphere (None: `MPCConfig`'s 0.1 m):
+    # a wider berth in the labels leaves room for the learner's path errors.
+    expert_keep_out_margin: float | None = None
 
     def __post_init__(self):
         if self.dart_sigma and any(self.action_noise_std):
             raise ValueError(f"dart_sigma ({self.dart_sigma}) and action_noise_std ({self.action_noise_std}) both "
                              "set executed-action noise: pass one")
+        if self.expert_keep_out_margin is not None:
+            room = math.dist(TASK.target_position, (0, 0, 0)) - TASK.keep_out_radius  # the port's own clearance
+            if not 0 <= self.expert_keep_out_margin < room:
+                raise ValueError(f"expert_keep_out_margin must be in [0, {room:.3f}) m (the docking port is that far "
+                                 f"outside the keep-out sphere), got {self.expert_keep_out_margin!r}")
+            if not self.expert.startswith("mpc"):
+                raise ValueError(f"expert_keep_out_margin is an MPC expert's setting, the expert is {self.expert!r}")
 
     @property
     def digest(self) -> str:
         """What keys the parts recorded with these settings (`provenance.settings_digest`); a zero
-        `target_coverage` or `dart_sigma` and an empty `randomize` are left out, so parts recorded
-        before those fields keep their key."""
+        `target_coverage` or `dart_sigma`, an empty `randomize` and no `expert_keep_out_margin` are
+        left out, so parts recorded before those fields keep their key."""
         fields = asdict(self)
         for name in ("target_coverage", "randomize", "dart_sigma"):
             if not fields[name]:
                 del fields[name]
+        if fields["expert_keep_out_margin"] is None:
+            del fields["expert_keep_out_margin"]
         return settings_digest(fields)
 
     def make_env(self):
@@ -233,13 +246,22 @@ def parse_randomize(items: list[str]) -> dict:
     return {key: list(span) for key, span in randomization.ranges(spans).items()}
 
 
-def make_expert(name: str, env):
-    """The expert controller by name (one of `EXPERTS`), from the controller registry."""
+def make_expert(name: str, env, keep_out_margin: float | None = None):
+    """The expert controller by name (one of `EXPERTS`), from the controller registry; an MPC
+    expert with `keep_out_margin` (m) keeps that clearance beyond the keep-out sphere."""
     from ..controllers.registry import make_controller
 
     if name not in EXPERTS:
         raise ValueError(f"expert must be one of {EXPERTS}, got {name!r}")
-    return make_controller(name, env)
+    if keep_out_margin is None:
+        return make_controller(name, env)
+    from .mpc import MPCExpert, PrivilegedMPC
+
+    if name == "mpc":
+        return MPCExpert.from_env(env, keep_out_margin=keep_out_margin)
+    if name == "mpc_privileged":
+        return PrivilegedMPC(env, keep_out_margin=keep_out_margin)
+    raise ValueError(f"a keep-out margin is an MPC expert's setting, the expert is {name!r}")
 
 
 def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: Path, repo_id: str,
@@ -260,7 +282,7 @@ def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: P
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
     env = settings.make_env()
-    expert = make_expert(settings.expert, env)
+    expert = make_expert(settings.expert, env, settings.expert_keep_out_margin)
     tmp = part_dir.with_name(part_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=FEATURES, root=tmp, use_videos=False)
@@ -732,6 +754,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         f"preset ({', '.join(randomization.PRESETS)}) and/or KEY=LO:HI with KEY one of "
                         f"{', '.join(randomization.RANGES)} (e.g. mass_factor=0.8:1.2 thrust_gain=0.7:1 "
                         "noise_scale=0:3); see lerobot_ilsrd.envs.randomization")
+    p.add_argument("--expert-keep-out-margin", type=float, default=None, metavar="M",
+                   help="the MPC expert plans to stay M m beyond the chief's keep-out sphere (default: its own "
+                        "0.1 m); below the port's own clearance")
     p.add_argument("--obs-noise-std", type=float, default=0.0, help="sensor noise std on every state component")
     p.add_argument("--action-noise-std", type=float, nargs=2, default=(0.0, 0.0), metavar=("THRUST", "TORQUE"),
                    help="Gaussian noise on the EXECUTED action (N/kg, N·m); the clean expert action is recorded")
@@ -803,12 +828,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     parent = next(p_ for p_ in [args.root, *args.root.parents] if p_.exists())
     if not (parent.is_dir() and os.access(parent, os.W_OK | os.X_OK)):
         p.error(f"--root {args.root} is not writable ({parent} is not a writable directory)")
-    args.settings = RecordingSettings(
-        expert=args.expert, episode_steps=args.episode_steps, obs_noise_std=args.obs_noise_std,
-        action_noise_std=tuple(args.action_noise_std), separation_range=tuple(args.separation_range),
-        max_initial_rate=args.max_initial_rate, coverage_steps=args.coverage_steps,
-        coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed,
-        target_coverage=args.target_coverage, randomize=randomize, dart_sigma=args.dart_sigma)
+    try:
+        args.settings = RecordingSettings(
+            expert=args.expert, episode_steps=args.episode_steps, obs_noise_std=args.obs_noise_std,
+            action_noise_std=tuple(args.action_noise_std), separation_range=tuple(args.separation_range),
+            max_initial_rate=args.max_initial_rate, coverage_steps=args.coverage_steps,
+            coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed,
+            target_coverage=args.target_coverage, randomize=randomize, dart_sigma=args.dart_sigma,
+            expert_keep_out_margin=args.expert_keep_out_margin)
+    except ValueError as e:
+        p.error(f"--expert-keep-out-margin: {e}")
     try:
         env = args.settings.make_env().unwrapped
     except ValueError as e:

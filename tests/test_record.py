@@ -121,6 +121,10 @@ def test_killed_recorder_resumes_from_its_parts(tmp_path):
     (["--repo-id", "no slash"], "--repo-id must look like"),
     (["--separation-range", "5", "1"], "--separation-range"),
     (["--root", "{file}/ds"], "not writable"),
+    (["--expert-keep-out-margin", "-0.1"], "--expert-keep-out-margin: expert_keep_out_margin must be in [0, 0.445)"),
+    (["--expert-keep-out-margin", "0.5"], "expert_keep_out_margin must be in [0, 0.445) m"),
+    (["--expert-keep-out-margin", "nan"], "expert_keep_out_margin must be in"),
+    (["--expert", "pd", "--expert-keep-out-margin", "0.2"], "an MPC expert's setting, the expert is 'pd'"),
 ])
 def test_bad_arguments_are_clear_errors(argv, match, capsys, tmp_path):
     (tmp_path / "file").write_text("")
@@ -190,3 +194,25 @@ def test_coverage_episodes_spread_over_the_state_space_and_are_recorded(tmp_path
     assert rec.load_settings(root) == settings
     # resuming to more coverage episodes adds only the new ones
     assert rec.record(REPO, root, num_episodes=1, seed=7, settings=settings, resume=True, coverage_episodes=4) == 5
+
+
+def test_the_expert_keeps_its_keep_out_margin_round_the_chief(tmp_path):
+    """From behind the chief the MPC goes round it to the port: by default it skims its planning
+    margin (0.1 m), with --expert-keep-out-margin 0.3 it keeps 0.3 m; the recorded settings say so
+    and key the parts apart."""
+    behind = [0.3, -2.0, 0.2, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0]  # the far side from the port (+y), at rest
+    clearance = {}
+    for margin in (None, 0.3):
+        settings = rec.RecordingSettings(expert="mpc", expert_keep_out_margin=margin)
+        env = settings.make_env()
+        traj = rollout(env, rec.make_expert("mpc", env, margin), seed=0, options={"initial_state": behind},
+                       max_steps=900)
+        clearance[margin] = np.linalg.norm(traj.states[:, :3], axis=1).min() - TASK.keep_out_radius
+        assert np.linalg.norm(traj.states[-1, :3] - TASK.target_position) < 0.2  # it reached the port
+    assert 0.05 < clearance[None] < 0.15 and 0.27 < clearance[0.3] < 0.35, clearance
+    assert rec.RecordingSettings(expert="mpc", expert_keep_out_margin=0.3).digest != rec.RecordingSettings().digest
+    assert "expert_keep_out_margin" not in rec.RecordingSettings().digest  # older parts keep their keys
+    root = tmp_path / "ds"
+    rec.main(["--repo-id", REPO, "--root", str(root), "--num-episodes", "0", "--coverage-episodes", "1",
+              "--coverage-steps", "5", "--expert-keep-out-margin", "0.3"])
+    assert rec.load_settings(root).expert_keep_out_margin == 0.3

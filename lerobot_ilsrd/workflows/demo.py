@@ -161,6 +161,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="record and roll out DAgger on per-episode plants drawn from these ranges (ilsrd-record)")
     p.add_argument("--dart-sigma", type=float, default=0.0, metavar="FRACTION",
                    help="DART noise on the expert's executed actions, recording and DAgger (ilsrd-record)")
+    p.add_argument("--expert-keep-out-margin", type=float, default=None, metavar="M",
+                   help="the MPC expert's clearance beyond the chief's keep-out sphere, recording and DAgger "
+                        "(ilsrd-record; default: the MPC's 0.1 m)")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -214,19 +217,21 @@ def main(argv=None) -> None:
     out = args.output_dir
     out.mkdir(parents=True, exist_ok=True)
     settings = {k: v for k, v in vars(args).items() if k != "output_dir"}
-    for name, default in (("randomize", None), ("dart_sigma", 0.0)):  # absent at their defaults: older runs resume
+    for name, default in (("randomize", None), ("dart_sigma", 0.0), ("expert_keep_out_margin", None)):
+        # absent at their defaults: older runs resume
         if settings[name] == default:
             del settings[name]
     stages = Stages(out, settings)
     dataset = out / "dataset"
     steps = args.episode_steps
     robust = [*(["--randomize", *args.randomize] if args.randomize else []), "--dart-sigma", args.dart_sigma]
+    margin = [] if args.expert_keep_out_margin is None else ["--expert-keep-out-margin", args.expert_keep_out_margin]
 
     stages.run("record", command(
         "ilsrd-record", "--repo-id", REPO_ID, "--root", dataset, "--num-episodes", args.episodes,
         "--coverage-episodes", args.coverage_episodes, "--episode-steps", steps, "--coverage-steps",
         args.coverage_steps, "--target-coverage", args.target_coverage, "--workers", args.workers, "--expert", args.expert,
-        *robust, *(["--resume"] if dataset.exists() else [])))
+        *robust, *margin, *(["--resume"] if dataset.exists() else [])))
     # Vanilla BC is the paper's plain baseline: it learns from the demonstrations only, so it
     # trains before DAgger grows the dataset.
     stages.run("train_ilsrd", train_command("ilsrd_cpu", args.ilsrd_steps, dataset, out / "train_ilsrd", args),
