@@ -519,7 +519,7 @@ def main(argv=None) -> None:
     paired = paired_with_base(results)
     what = (f"{args.episodes} held-out episodes ({args.seed_role} seeds {args.seed}-{args.seed + args.episodes - 1})"
             if args.protocol == "heldout" else f"the paper protocol ({args.initial_states} starts × {args.runs} runs)")
-    what += f" on plants drawn per episode from `{json.dumps(args.randomize)}`" if args.randomize else " (nominal plant)"
+    what += f" on plants drawn per episode from `{json.dumps(args.randomize)}`" if args.randomize else " on the nominal plant"
     text = (f"# Ablation ({args.preset} preset)\n\nGenerated {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. Each "
             f"trained variant: {args.steps} lerobot-train steps, then {args.dagger_rounds} DAgger rounds "
             f"(`{json.dumps(args.recipe)}`), training seeds {args.seeds}; scored on {what} of {args.episode_steps} "
