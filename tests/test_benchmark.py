@@ -246,3 +246,32 @@ def test_ablation_summary_is_mean_and_spread_over_seeds():
     assert s["cs"] == {"mean": 10.0, "std": 0.0, "seeds": 1}  # seed 2 never settles
     row = ablation.table({"X": s}).splitlines()[-1]
     assert row.startswith("| X | 1/2, 2/2 | 75% [") and "] | 1/4 | " in row and "10 ± 0 (1 seeds)" in row
+
+
+def test_collision_sites_against_closed_forms_and_a_real_benchmark_folder(tmp_path, capsys):
+    """The site of a collision: a straight run in from the far side hits at the angle the
+    geometry gives and never neared the port; an overshoot after the port is "at the port";
+    the ram controller's crashes in a real benchmark folder are all counted."""
+    from lerobot_ilsrd.benchmark import collisions
+    from lerobot_ilsrd.envs.task import TASK
+
+    port = np.asarray(TASK.target_position)
+    line = np.zeros((50, 13))
+    line[:, 1] = np.linspace(-3.0, -0.99, 50)  # along −y, into the chief's far side
+    site = collisions.collision_site(line)
+    assert not site["at_port"]
+    assert site["angle_deg"] == pytest.approx(np.degrees(np.arccos(-port[1] / np.linalg.norm(port))))
+    overshoot = np.zeros((3, 13))
+    overshoot[:, :3] = [port * 1.5, port * 1.05, port / np.linalg.norm(port) * 0.99]
+    assert collisions.collision_site(overshoot) == {"at_port": True, "angle_deg": pytest.approx(0.0, abs=1e-5)}
+
+    bench.main(["--controllers", "ram", "--protocols", "heldout", "--episodes", "2", "--episode-steps", "600",
+                "--output-dir", str(tmp_path / "ram")])
+    rows = list(bench.load_done(tmp_path / "ram").values())
+    assert all(r["status"] == "crashed" for r in rows)
+    c = collisions.collisions([tmp_path / "ram", tmp_path / "ram"])[("test", "{}")]
+    assert c["episodes"] == 4 and c["collisions"] == 4 and c["at_port"] + c["on_the_way_in"] == 4
+    assert c["repeated_starts"] == [300_000, 300_001]  # the same folder twice: every start repeats
+    capsys.readouterr()
+    collisions.main([str(tmp_path / "ram")])
+    assert "| test | `{}` | 2 | 2 |" in capsys.readouterr().out

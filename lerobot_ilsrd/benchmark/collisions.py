@@ -1,0 +1,77 @@
+"""Where the collisions with the chief happen, from evaluation folders' saved trajectories.
+
+`python -m lerobot_ilsrd.benchmark.collisions FOLDER...` (an `ilsrd-ablation` run folder, an
+`ilsrd-benchmark` or `ilsrd-sweep` output): per seed role and env setting, the collisions split
+into those *at the port* (the deputy had come within `NEAR_PORT` of the docking port, then
+overshot into the chief) and those *on the way in* (it never got that close: its path cut through
+the keep-out sphere), the angle between the collision point and the port's direction from the
+chief's centre (0°: under the port; 180°: the far side), and the starts that collide in more
+than one folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from ..dataset_tools import seeds
+from ..envs.task import TASK
+from .run import load_done
+
+NEAR_PORT = 0.3  # m from the docking port
+
+
+def collision_site(states: np.ndarray, port=TASK.target_position) -> dict:
+    """A crashed episode's states (T+1, 13): whether it came within `NEAR_PORT` of the port first,
+    and the collision point's angle (deg) from the port's direction."""
+    r, port = states[:, :3], np.asarray(port, dtype=float)
+    hit = r[-1]
+    cos = hit @ port / (np.linalg.norm(hit) * np.linalg.norm(port))
+    return {"at_port": bool(np.linalg.norm(r - port, axis=1).min() < NEAR_PORT),
+            "angle_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))}
+
+
+def collisions(folders: list[Path]) -> dict[tuple[str, str], dict]:
+    """{(seed role, env settings as JSON): {episodes, collisions, at_port, on_the_way_in,
+    angle_deg (quartiles), repeated_starts (seeds that collide in more than one folder)}}."""
+    groups: dict[tuple[str, str], dict] = {}
+    for folder in folders:
+        for row in load_done(folder).values():
+            g = groups.setdefault((seeds.role_of(row["seed"]), json.dumps(row["env_kwargs"], sort_keys=True)),
+                                  {"episodes": 0, "sites": [], "seeds": Counter()})
+            g["episodes"] += 1
+            if row["metrics"]["collided"]:
+                g["sites"].append(collision_site(np.load(folder / row["trajectory"])["states"]))
+                g["seeds"][row["seed"]] += 1
+    out = {}
+    for key, g in groups.items():
+        angles = [s["angle_deg"] for s in g["sites"]]
+        near = sum(s["at_port"] for s in g["sites"])
+        out[key] = {"episodes": g["episodes"], "collisions": len(g["sites"]), "at_port": near,
+                    "on_the_way_in": len(g["sites"]) - near,
+                    "angle_deg": np.percentile(angles, [0, 25, 50, 75, 100]).round(0).tolist() if angles else [],
+                    "repeated_starts": sorted(s for s, n in g["seeds"].items() if n > 1)}
+    return out
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="python -m lerobot_ilsrd.benchmark.collisions", description=__doc__.split("\n\n")[0])
+    p.add_argument("folders", type=Path, nargs="+", help="evaluation folders (each with an episodes.jsonl)")
+    args = p.parse_args(argv)
+    for folder in args.folders:
+        if not (folder / "episodes.jsonl").is_file():
+            p.error(f"{folder} holds no episodes.jsonl")
+    print("| seeds | env settings | episodes | collisions | at the port | on the way in | "
+          "angle from the port axis, min/25/50/75/max % (deg) | starts colliding in > 1 folder |")
+    print("|---|---|---|---|---|---|---|---|")
+    for (role, setting), c in sorted(collisions(args.folders).items()):
+        print(f"| {role} | `{setting}` | {c['episodes']} | {c['collisions']} | {c['at_port']} | {c['on_the_way_in']} | "
+              f"{', '.join(f'{a:.0f}' for a in c['angle_deg']) or '—'} | {len(c['repeated_starts'])} |")
+
+
+if __name__ == "__main__":
+    main()
