@@ -206,7 +206,7 @@ def test_the_expert_keeps_its_keep_out_margin_round_the_chief(tmp_path):
         settings = rec.RecordingSettings(expert="mpc", expert_keep_out_margin=margin)
         env = settings.make_env()
         traj = rollout(env, rec.make_expert("mpc", env, margin), seed=0, options={"initial_state": behind},
-                       max_steps=900)
+                       max_steps=300)  # round the chief by step ~140, near the port by ~260
         clearance[margin] = np.linalg.norm(traj.states[:, :3], axis=1).min() - TASK.keep_out_radius
         assert np.linalg.norm(traj.states[-1, :3] - TASK.target_position) < 0.2  # it reached the port
     assert 0.05 < clearance[None] < 0.15 and 0.27 < clearance[0.3] < 0.35, clearance
