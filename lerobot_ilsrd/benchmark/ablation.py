@@ -49,7 +49,7 @@ import sys
 import tempfile
 import threading
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -66,7 +66,7 @@ from ..lerobot_cli import FINAL_CHECKPOINT, command, dying_with_parent, lerobot_
 from ..output_dir import create_output_dir
 from ..presets import preset_path
 from ..workflows.dagger import final_checkpoint
-from .protocols import HELDOUT_SEED, make_protocol
+from .protocols import HELDOUT_SEED, make_protocol, with_randomized_plants
 from .run import evaluate, load_done
 
 BASE = "IL-SRD (ours)"
@@ -479,10 +479,8 @@ def main(argv=None) -> None:
 
     args = parse_args(argv)
     out = create_output_dir(args.output_dir.resolve(), "ilsrd-ablation")
-    protocol = make_protocol(args.protocol, initial_states=args.initial_states, runs=args.runs, episodes=args.episodes,
-                             seed=args.seed)
-    if args.randomize:
-        protocol = replace(protocol, env_kwargs={**protocol.env_kwargs, "randomize": args.randomize})
+    protocol = with_randomized_plants(make_protocol(args.protocol, initial_states=args.initial_states, runs=args.runs,
+                                                    episodes=args.episodes, seed=args.seed), args.randomize)
     base = PRESETS[args.preset][BASE]
     inference = [n for n in args.variants if args.variants[n].inference_only]
     trained = [n for n in args.variants if n not in inference]

@@ -12,14 +12,13 @@ than one folder.
 from __future__ import annotations
 
 import argparse
-import json
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from ..dataset_tools import seeds
 from ..envs.task import TASK
+from .paired import evaluation_group
 from .run import load_done
 
 NEAR_PORT = 0.3  # m from the docking port
@@ -41,8 +40,7 @@ def collisions(folders: list[Path]) -> dict[tuple[str, str], dict]:
     groups: dict[tuple[str, str], dict] = {}
     for folder in folders:
         for row in load_done(folder).values():
-            g = groups.setdefault((seeds.role_of(row["seed"]), json.dumps(row["env_kwargs"], sort_keys=True)),
-                                  {"episodes": 0, "sites": [], "seeds": Counter()})
+            g = groups.setdefault(evaluation_group(row), {"episodes": 0, "sites": [], "seeds": Counter()})
             g["episodes"] += 1
             if row["metrics"]["collided"]:
                 g["sites"].append(collision_site(np.load(folder / row["trajectory"])["states"]))

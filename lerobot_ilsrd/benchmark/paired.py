@@ -28,6 +28,11 @@ def episode_id(row: dict) -> str:
     return json.dumps([row["env_kwargs"], row["seed"], row["initial_state"], row["episode_steps"]], sort_keys=True)
 
 
+def evaluation_group(row: dict) -> tuple[str, str]:
+    """(seed role, env settings as JSON): the rows a table pools, never validation with test."""
+    return seeds.role_of(row["seed"]), json.dumps(row["env_kwargs"], sort_keys=True)
+
+
 def rows_by_episode(folder: Path, controller: str | None) -> dict[str, dict]:
     """The folder's rows (of `controller` if given) by `episode_id`; ValueError if one episode has
     rows of several controllers or checkpoints there."""
@@ -52,8 +57,7 @@ def compare(a: list[Path], b: list[Path],
     for fa, fb in zip(a, b):
         ra, rb = rows_by_episode(fa, controllers[0]), rows_by_episode(fb, controllers[1])
         for key in sorted(ra.keys() & rb.keys()):
-            group = (seeds.role_of(ra[key]["seed"]), json.dumps(ra[key]["env_kwargs"], sort_keys=True))
-            side_a, side_b = outcomes.setdefault(group, ([], []))
+            side_a, side_b = outcomes.setdefault(evaluation_group(ra[key]), ([], []))
             side_a.append(ra[key]["metrics"])
             side_b.append(rb[key]["metrics"])
     out = {}

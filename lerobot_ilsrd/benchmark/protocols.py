@@ -58,6 +58,14 @@ def with_safety_filter(protocol: Protocol, safety_filter: str) -> Protocol:
     return replace(protocol, env_kwargs={**protocol.env_kwargs, "safety_filter": safety_filter})
 
 
+def with_randomized_plants(protocol: Protocol, randomize: dict | None) -> Protocol:
+    """The protocol with each episode's plant drawn from `randomize` (the env's ranges; None or
+    empty: unchanged, so its episodes keep their keys)."""
+    if not randomize:
+        return protocol
+    return replace(protocol, env_kwargs={**protocol.env_kwargs, "randomize": randomize})
+
+
 def paper_starts(count: int = 5) -> list[tuple[float, ...]]:
     """The fixed start states of the paper protocol (from the env's own distribution)."""
     env = gym.make(GYM_ID)

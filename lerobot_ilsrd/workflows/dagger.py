@@ -117,13 +117,11 @@ def validation_score(checkpoint: Path, first_seed: int, episodes: int, steps: in
     plants drawn from `randomize` if given (the rollouts' ranges; all episodes stepped together;
     rows and trajectories kept in `out`, keyed by the checkpoint's digest, so a rerun reuses them)."""
     from ..controllers.registry import controller_for_checkpoint
-    from ..benchmark.protocols import make_protocol
+    from ..benchmark.protocols import make_protocol, with_randomized_plants
     from ..benchmark.run import evaluate, load_done
     from ..envs import metrics
 
-    protocol = make_protocol("heldout", episodes=episodes, seed=first_seed)
-    if randomize:
-        protocol = replace(protocol, env_kwargs={"randomize": randomize})
+    protocol = with_randomized_plants(make_protocol("heldout", episodes=episodes, seed=first_seed), randomize)
     out.mkdir(parents=True, exist_ok=True)
     rows = evaluate(controller_for_checkpoint(checkpoint), checkpoint, protocol, out, steps, episodes, load_done(out))
     summary = metrics.summarize([r["metrics"] for r in rows])
