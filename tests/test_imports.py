@@ -4,15 +4,20 @@ torch or LeRobot; LeRobot's registries knowing our types whichever is imported f
 import subprocess
 import sys
 import textwrap
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
 from conftest import ENV
 
 
+def interpret(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=ENV, capture_output=True, text=True,
+                          timeout=300)
+
+
 def python(code: str) -> None:
-    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=ENV, capture_output=True, text=True,
-                         timeout=300)
+    out = interpret(code)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
 
 
@@ -57,7 +62,7 @@ def test_every_envs_module_but_lerobot_env_imports_without_torch_or_lerobot():
     """)
 
 
-@pytest.mark.parametrize("before, after", [
+IMPORT_ORDERS = [
     ("import lerobot_ilsrd", POLICIES + ENVS + STEPS),
     ("import lerobot_ilsrd", ENVS + STEPS + POLICIES),
     ("import lerobot_ilsrd", STEPS + POLICIES + ENVS),
@@ -75,9 +80,21 @@ def test_every_envs_module_but_lerobot_env_imports_without_torch_or_lerobot():
     ("import lerobot_ilsrd.policies.vanilla_bc.modeling_vanilla_bc", POLICIES + ENVS + STEPS),
     ("import lerobot_ilsrd; from lerobot.policies.factory import get_policy_class, make_policy",
      POLICIES + ENVS + STEPS + "assert get_policy_class('ilsrd').__name__ == 'ILSRDPolicy'\n"),
-])
-def test_lerobot_knows_our_types_whichever_is_imported_first(before, after):
-    python(before + "\n" + after + SETTLED)
+]
+
+
+@pytest.fixture(scope="module")
+def import_orders():
+    """Each order's interpreter, run two at a time (one per core) as soon as the first case asks:
+    every one imports LeRobot and torch, which is most of this file's time."""
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        yield {case: pool.submit(interpret, case[0] + "\n" + case[1] + SETTLED) for case in IMPORT_ORDERS}
+
+
+@pytest.mark.parametrize("before, after", IMPORT_ORDERS)
+def test_lerobot_knows_our_types_whichever_is_imported_first(before, after, import_orders):
+    out = import_orders[before, after].result()
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
 
 
 def test_gym_make_after_import_lerobot_ilsrd_needs_neither_lerobot_nor_torch():
