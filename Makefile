@@ -25,10 +25,11 @@ test: install
 demo: install
 	$(PY) -m lerobot_ilsrd.workflows.demo
 
-# The robust recipe end to end: randomised plants, the privileged MPC labelling, DART noise.
+# The robust recipe end to end (chosen on validation seeds): randomised plants, the privileged MPC
+# labelling 0.3 m beyond the keep-out sphere, no DART.
 demo-robust: install
 	$(PY) -m lerobot_ilsrd.workflows.demo --output-dir outputs/demo-robust --randomize wide \
-		--expert mpc_privileged --dart-sigma 0.05
+		--expert mpc_privileged --dart-sigma 0 --expert-keep-out-margin 0.3
 
 # The demo once per training seed (1000, 2000, 3000), then outputs/demo_seeds/summary.md.
 demo-seeds: install

@@ -11,10 +11,11 @@
 6. report: ``<output-dir>/report.md`` (stage wall times, docking rate per DAgger round, test
    rates with both readings of "docked", the table in the paper's layout, the error figure).
 
-The robust recipe (`make demo-robust`: `--randomize`, `--expert mpc_privileged`, `--dart-sigma`)
-records and labels on per-episode randomised plants, with the MPC planning on each episode's true
-plant and DART noise on the executed actions; DAgger's per-round score flies those plants too,
-and the test stages (lerobot-eval, the benchmark) the nominal one.
+The robust recipe (`make demo-robust`: `--randomize wide --expert mpc_privileged --dart-sigma 0
+--expert-keep-out-margin 0.3`, chosen on validation seeds) records and labels on per-episode
+randomised plants, with the MPC planning on each episode's true plant 0.3 m beyond the keep-out
+sphere; DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
+benchmark) the nominal one. `--dart-sigma` adds DART noise to the expert's executed actions.
 
 Seeds (see `dataset_tools.seeds`): recording, coverage, DAgger rollouts, validation (DAgger's
 per-round score) and test (the reported numbers) ranges are disjoint. Every stage's output is
