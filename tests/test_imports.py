@@ -16,9 +16,12 @@ def interpret(code: str) -> subprocess.CompletedProcess:
                           timeout=300)
 
 
-def python(code: str) -> None:
-    out = interpret(code)
+def assert_ran(out: subprocess.CompletedProcess) -> None:
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+
+
+def python(code: str) -> None:
+    assert_ran(interpret(code))
 
 
 POLICIES = textwrap.dedent("""
@@ -93,8 +96,7 @@ def import_orders():
 
 @pytest.mark.parametrize("before, after", IMPORT_ORDERS)
 def test_lerobot_knows_our_types_whichever_is_imported_first(before, after, import_orders):
-    out = import_orders[before, after].result()
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert_ran(import_orders[before, after].result())
 
 
 def test_gym_make_after_import_lerobot_ilsrd_needs_neither_lerobot_nor_torch():
