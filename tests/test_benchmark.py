@@ -76,23 +76,18 @@ def test_bad_arguments_are_clear_errors(argv, match, capsys):
     assert match in capsys.readouterr().err
 
 
-def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset, tmp_path):
-    """Two variants for one seed through the real CLIs, two runs at once: the base (trained and
+def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset, tiny_ablation, tmp_path):
+    """Three variants for one seed through the real CLIs, two runs at once: the base (trained and
     its DAgger round) and the zero target (the same) side by side, each on one torch thread with
     its output in its run directory, then an inference-time variant on the base's final
     checkpoint; the dataset is copied per run and the original never grows; a rerun (one run at
-    a time) in the moved output dir recomputes nothing; other settings are refused."""
-    from conftest import BIN, ENV, REPO, run
+    a time) in the moved output dir recomputes nothing; other settings are refused. The run is
+    the shared `tiny_ablation` (the Ray tests compare with it); moved here, it is put back."""
+    from conftest import ENV, run
 
     from lerobot_ilsrd.dataset_tools.provenance import dataset_digest
 
-    out = tmp_path / "abl"
-    before = dataset_digest(tiny_dataset)
-    argv = [BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, "--repo-id", REPO, "--variants",
-            "Zero Initial Target,w/o temporal aggregation", "--seeds", "7", "--steps", "2", "--dagger-rounds", "1",
-            "--dagger-rollouts", "1", "--label-every", "20", "--segment-steps", "5", "--dagger-train-steps", "2",
-            "--batch-size", "4", "--episodes", "2", "--episode-steps", "30", "--workers", "1", "--output-dir", out]
-    log = run(argv + ["--jobs", "2"], cwd=tmp_path).stdout  # the default config is found outside the checkout
+    out, log = tiny_ablation.out, tiny_ablation.log  # the default config was found outside the checkout
     events = [line.split(":")[0] for line in log.splitlines() if "training" in line and line.startswith("[ablation]")]
     assert set(events[:2]) == {"[ablation] training IL-SRD (ours), seed 7",
                                "[ablation] training Zero Initial Target, seed 7"}, log  # both started before
@@ -100,13 +95,13 @@ def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset,
     text = (out / "ablation.md").read_text()
     assert "| Zero Initial Target | " in text
     assert "| w/o temporal aggregation |" in text and "1 DAgger rounds" in text
-    assert dataset_digest(tiny_dataset) == before
+    assert dataset_digest(tiny_dataset) == tiny_ablation.dataset_digest
     zero = out / "zero_initial_target" / "seed_7"
     cfg = json.loads((zero / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
     assert cfg["decoder_target"] == "zero"
     rounds = json.loads((zero / "dagger" / "dagger.json").read_text())["rounds"]
     assert [r["round"] for r in rounds] == [1] and rounds[0]["segments"] > 0  # no validation: no round 0
-    assert dataset_digest(zero / "dataset") != before  # DAgger grew the run's own copy
+    assert dataset_digest(zero / "dataset") != tiny_ablation.dataset_digest  # DAgger grew the run's own copy
     assert f"(OMP_NUM_THREADS=1, output: {zero / 'train.log'})" in log
     assert "End of training" in (zero / "train.log").read_text()  # lerobot-train's own output
     derived = json.loads((out / "w_o_temporal_aggregation" / "seed_7" / "pretrained_model" / "config.json").read_text())
@@ -116,19 +111,21 @@ def test_ablation_trains_variants_with_dagger_per_seed_and_resumes(tiny_dataset,
         out / "w_o_temporal_aggregation" / "seed_7" / "pretrained_model" / "model.safetensors").read_bytes()
     summary = json.loads((out / "ablation.json").read_text())["summaries"]
     assert summary["Zero Initial Target"]["episodes"] == {"7": 2}
-    episodes = {p: p.read_text().count("\n") for p in out.rglob("episodes.jsonl")}
-    assert len(episodes) == 2 and set(episodes.values()) == {2}
+    episodes = {p.relative_to(out): p.read_text().count("\n") for p in out.rglob("episodes.jsonl")}
+    assert len(episodes) == 3 and set(episodes.values()) == {2}
     moved = tmp_path / "moved"
     out.rename(moved)  # a run folder moved (to another disk, say) still resumes
-    argv[argv.index("--output-dir") + 1] = moved
-    log = run(argv, cwd=tmp_path).stdout  # resumed: nothing trained or evaluated again
-    assert "[ablation] training" not in log and "round 1: done before" in log, log
-    assert {p.relative_to(moved): p.read_text().count("\n") for p in moved.rglob("episodes.jsonl")} == {
-        p.relative_to(out): n for p, n in episodes.items()}
-    argv[argv.index("--steps") + 1] = "3"
-    again = subprocess.run([str(a) for a in argv], cwd=tmp_path, env=ENV, capture_output=True,
-                           text=True, timeout=300)
-    assert again.returncode != 0 and "made with other steps" in again.stderr  # never mixed with the 2-step one
+    try:
+        argv = [moved if a == out else a for a in tiny_ablation.argv]
+        log = run(argv, cwd=tmp_path).stdout  # resumed: nothing trained or evaluated again
+        assert "[ablation] training" not in log and "round 1: done before" in log, log
+        assert {p.relative_to(moved): p.read_text().count("\n") for p in moved.rglob("episodes.jsonl")} == episodes
+        argv[argv.index("--steps") + 1] = "3"
+        again = subprocess.run([str(a) for a in argv], cwd=tmp_path, env=ENV, capture_output=True,
+                               text=True, timeout=300)
+        assert again.returncode != 0 and "made with other steps" in again.stderr  # never mixed with the 2-step one
+    finally:
+        moved.rename(out)
 
 
 def test_ablation_history_variant_on_validation_seeds_and_randomised_plants(tiny_dataset, tmp_path):
@@ -144,7 +141,8 @@ def test_ablation_history_variant_on_validation_seeds_and_randomised_plants(tiny
     out = tmp_path / "abl"
     run([BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, "--repo-id", REPO, "--variants",
          f"IL-SRD (ours),{history}", "--seeds", "7", "--steps", "2", "--dagger-rounds", "0", "--episodes", "2",
-         "--episode-steps", "30", "--seed", "100000", "--randomize", "mass_factor=1.4:1.5", "--output-dir", out],
+         "--episode-steps", "30", "--seed", "100000", "--randomize", "mass_factor=1.4:1.5", "--jobs", "2",
+         "--output-dir", out],
         cwd=tmp_path)
     text = (out / "ablation.md").read_text()
     assert "validation seeds 100000-100001" in text and '{"mass_factor": [1.4, 1.5]}' in text

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import ray
 
-from conftest import BIN, ENV, REPO, pids_where, running
+from conftest import BIN, ENV, TINY_ABLATION, pids_where, running
 from lerobot_ilsrd import parallel
 from lerobot_ilsrd.benchmark import ablation, sweep
 from lerobot_ilsrd.benchmark import run as bench
@@ -168,20 +168,18 @@ def test_a_shipped_folder_or_file_is_unpacked_in_the_worker_not_read_at_its_path
     assert parallel.ship(folder, "digest-of-folder") is tasks[0][0]  # put once per digest
 
 
-ABLATION = ["--repo-id", REPO, "--variants", "IL-SRD (ours)", "--steps", "2", "--dagger-rounds", "1",
-            "--dagger-rollouts", "1", "--label-every", "20", "--segment-steps", "5", "--dagger-train-steps", "2",
-            "--batch-size", "4", "--episodes", "2", "--episode-steps", "30", "--workers", "1"]
+ABLATION = [*TINY_ABLATION, "--variants", "IL-SRD (ours)"]
 
 
-def test_ablation_trains_on_both_nodes_and_gets_the_local_weights(cluster, tiny_dataset, tmp_path, capfd):
+def test_ablation_trains_on_both_nodes_and_gets_the_local_weights(cluster, tiny_dataset, tiny_ablation, tmp_path,
+                                                                  capfd):
     """Two training runs (lerobot-train and a DAgger round each) as two Ray tasks, one per node,
     the dataset shipped: each run's folder comes back whole, seed 7's weights and episodes are
-    the local backend's byte for byte, and a rerun resumes from what came back."""
+    the local backend's byte for byte (its run in the shared `tiny_ablation`, the same settings),
+    and a rerun resumes from what came back."""
     from lerobot_ilsrd.dataset_tools.provenance import dataset_digest
 
-    local, remote = tmp_path / "local", tmp_path / "ray"
-    subprocess.run([BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, *ABLATION, "--seeds", "7", "--jobs", "2",
-                    "--output-dir", local], env=ENV, check=True, capture_output=True, timeout=600)
+    local, remote = tiny_ablation.out, tmp_path / "ray"
     argv = ["--dataset-root", str(tiny_dataset), *ABLATION, "--seeds", "7,8", "--backend", "ray", "--ray-address",
             cluster.address, "--output-dir", str(remote)]
     ablation.main(argv)
