@@ -253,15 +253,7 @@ def make_expert(name: str, env, keep_out_margin: float | None = None):
 
     if name not in EXPERTS:
         raise ValueError(f"expert must be one of {EXPERTS}, got {name!r}")
-    if keep_out_margin is None:
-        return make_controller(name, env)
-    from .mpc import MPCExpert, PrivilegedMPC
-
-    if name == "mpc":
-        return MPCExpert.from_env(env, keep_out_margin=keep_out_margin)
-    if name == "mpc_privileged":
-        return PrivilegedMPC(env, keep_out_margin=keep_out_margin)
-    raise ValueError(f"a keep-out margin is an MPC expert's setting, the expert is {name!r}")
+    return make_controller(name, env, **({} if keep_out_margin is None else {"keep_out_margin": keep_out_margin}))
 
 
 def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: Path, repo_id: str,

@@ -196,6 +196,21 @@ def test_coverage_episodes_spread_over_the_state_space_and_are_recorded(tmp_path
     assert rec.record(REPO, root, num_episodes=1, seed=7, settings=settings, resume=True, coverage_episodes=4) == 5
 
 
+def test_an_expert_option_goes_through_the_controller_registry():
+    """The margin reaches the expert through `make_controller`, the one place controllers are
+    built; a controller without that option refuses it, naming it."""
+    from lerobot_ilsrd.controllers.registry import make_controller
+
+    env = rec.RecordingSettings().make_env()
+    for name in ("mpc", "mpc_privileged"):
+        assert rec.make_expert(name, env, 0.3).config.keep_out_margin == 0.3
+        assert rec.make_expert(name, env).config.keep_out_margin == 0.1  # MPCConfig's default
+    with pytest.raises(ValueError, match=r"controller 'pd' takes no option keep_out_margin \(its options: none\)"):
+        rec.make_expert("pd", env, 0.3)
+    with pytest.raises(ValueError, match=r"controller 'mpc' takes no option horizon_s \(its options: keep_out_margin\)"):
+        make_controller("mpc", env, horizon_s=5)
+
+
 def test_the_expert_keeps_its_keep_out_margin_round_the_chief(tmp_path):
     """From behind the chief the MPC goes round it to the port: by default it skims its planning
     margin (0.1 m), with --expert-keep-out-margin 0.3 it keeps 0.3 m; the recorded settings say so

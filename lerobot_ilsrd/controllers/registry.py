@@ -24,6 +24,7 @@ class ControllerSpec:
     factory: Callable
     label: str
     checkpoint_type: str | None = None  # as `checkpoint_type(path)` reads it
+    options: tuple[str, ...] = ()  # keyword options its factory takes (`make_controller`)
 
     @property
     def needs_checkpoint(self) -> bool:
@@ -112,16 +113,16 @@ def check_checkpoint_files(path: Path) -> None:
             _check_safetensors(path / state_file)
 
 
-def _mpc(env, checkpoint):
+def _mpc(env, checkpoint, **options):
     from ..dataset_tools.mpc import MPCExpert
 
-    return MPCExpert.from_env(env)
+    return MPCExpert.from_env(env, **options)
 
 
-def _mpc_privileged(env, checkpoint):
+def _mpc_privileged(env, checkpoint, **options):
     from ..dataset_tools.mpc import PrivilegedMPC
 
-    return PrivilegedMPC(env)
+    return PrivilegedMPC(env, **options)
 
 
 def _pid(env, checkpoint):
@@ -160,9 +161,10 @@ def _rl(env, checkpoint):
     return load_controller(checkpoint)
 
 
+MPC_OPTIONS = ("keep_out_margin",)  # m beyond the keep-out sphere the plan keeps (`MPCConfig`)
 CONTROLLERS: dict[str, ControllerSpec] = {
-    "mpc": ControllerSpec(_mpc, "MPC"),
-    "mpc_privileged": ControllerSpec(_mpc_privileged, "MPC (true plant)"),
+    "mpc": ControllerSpec(_mpc, "MPC", options=MPC_OPTIONS),
+    "mpc_privileged": ControllerSpec(_mpc_privileged, "MPC (true plant)", options=MPC_OPTIONS),
     "pid": ControllerSpec(_pid, "PID"),
     "pd": ControllerSpec(_pd, "PD"),
     "ram": ControllerSpec(_ram, "Ram (aimed at the chief)"),
@@ -184,13 +186,19 @@ def controller_for_checkpoint(checkpoint: Path) -> str:
     return names[0]
 
 
-def make_controller(name: str, env, checkpoint: Path | None = None):
+def make_controller(name: str, env, checkpoint: Path | None = None, **options):
+    """The controller `name` for `env`, with its checkpoint if it is learned and any of its
+    spec's `options` (e.g. an MPC's ``keep_out_margin``); ValueError naming a bad one."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose from {sorted(CONTROLLERS)}")
     spec = CONTROLLERS[name]
     if spec.needs_checkpoint and checkpoint is None:
         raise ValueError(f"controller {name!r} needs a checkpoint (--checkpoint {name}=PATH)")
-    return spec.factory(env, checkpoint)
+    unknown = sorted(set(options) - set(spec.options))
+    if unknown:
+        raise ValueError(f"controller {name!r} takes no option {', '.join(unknown)} "
+                         f"(its options: {', '.join(spec.options) or 'none'})")
+    return spec.factory(env, checkpoint, **options)
 
 
 def parse_checkpoints(items: list[str], controllers: list[str]) -> dict[str, Path]:
