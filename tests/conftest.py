@@ -60,21 +60,21 @@ def checkpoint(tiny_dataset, tmp_path_factory):
 TINY_ABLATION = ["--repo-id", REPO, "--steps", "2", "--dagger-rounds", "1", "--dagger-rollouts", "1",
                  "--label-every", "20", "--segment-steps", "5", "--dagger-train-steps", "2", "--batch-size", "4",
                  "--episodes", "2", "--episode-steps", "30", "--workers", "1"]
-TINY_ABLATION_VARIANTS = ["--variants", "IL-SRD (ours),Zero Initial Target,w/o temporal aggregation", "--seeds", "7"]
 
 
 @pytest.fixture(scope="session")
 def tiny_ablation(tiny_dataset, tmp_path_factory):
     """`ilsrd-ablation` run once from outside the checkout, two runs at a time: the base (IL-SRD
     (ours), trained and its DAgger round) and the zero target side by side for seed 7, then the
-    inference-time variant on the base; all three scored on 2 episodes. Its argv, output dir, stdout and the dataset's digest
-    before the run; tests only read the output dir (or move it and put it back)."""
+    inference-time variant on the base; all three scored on 2 episodes. Its argv, output dir,
+    stdout and the dataset's digest before the run; tests only read the output dir (or move it
+    and put it back)."""
     from lerobot_ilsrd.dataset_tools.provenance import dataset_digest
 
     cwd = tmp_path_factory.mktemp("ablation")
     out = cwd / "abl"
-    argv = [BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, *TINY_ABLATION, *TINY_ABLATION_VARIANTS,
-            "--output-dir", out]
+    argv = [BIN / "ilsrd-ablation", "--dataset-root", tiny_dataset, *TINY_ABLATION, "--variants",
+            "IL-SRD (ours),Zero Initial Target,w/o temporal aggregation", "--seeds", "7", "--output-dir", out]
     before = dataset_digest(tiny_dataset)
     log = run(argv + ["--jobs", "2"], cwd=cwd).stdout
     return SimpleNamespace(argv=argv, out=out, log=log, dataset_digest=before)
