@@ -62,6 +62,7 @@ dock (steps 1003 / 1174 / 1462, min / median / max, of 2,500) and stay docked; `
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import shutil
 import subprocess
@@ -119,6 +120,11 @@ class MPCConfig:
        against [8, −2.2, −8] converged), and DAgger labels segments that start cold.
     max_speed: per-axis speed cap (m/s) on the planned translation nodes (default 1).
     keep_out_margin: the planned nodes keep ‖r‖ ≥ keep_out_radius + margin (m, default 0.1).
+    keep_out_flank_margin: if given, the margin (m) on the chief's flank instead: a node more
+       than 2·approach_cone_deg from the port's direction r̂/|r̂| keeps this margin, one within
+       approach_cone_deg keeps keep_out_margin, and the margin goes linearly with the angle in
+       between (a wide berth round the chief, the close one only in the approach corridor).
+    approach_cone_deg: half-angle (deg) of that approach corridor (default 30).
     slack_weight: L1 and quadratic penalty on the keep-out slack (m, m²).
     """
 
@@ -142,6 +148,8 @@ class MPCConfig:
     compile_residual: bool = True
     max_speed: float = 1.0
     keep_out_margin: float = 0.1
+    keep_out_flank_margin: float | None = None
+    approach_cone_deg: float = 30.0
     slack_weight: float = 1e6
 
 
@@ -338,6 +346,14 @@ class _TranslationQP:
         self.stale_distance = 0.5  # m; a plan whose first node is this far off is not reused
         if not 0 <= self.rho < np.linalg.norm(target):
             raise ValueError(f"keep_out_radius + keep_out_margin ({self.rho!r} m) must be in [0, |target|)")
+        flank = cfg.keep_out_margin if cfg.keep_out_flank_margin is None else cfg.keep_out_flank_margin
+        if not (math.isfinite(flank) and flank >= 0):
+            raise ValueError(f"keep_out_flank_margin must be finite and >= 0 (m), got {flank!r}")
+        if not 0 < cfg.approach_cone_deg < 90:
+            raise ValueError(f"approach_cone_deg must be in (0, 90) degrees, got {cfg.approach_cone_deg!r}")
+        self.flank_extra = float(flank) - float(cfg.keep_out_margin)  # m added on the flank
+        self.port_direction = target / np.linalg.norm(target)
+        self.cone = math.radians(cfg.approach_cone_deg)
         self.Phi, self.d, self.N, self.nU = Phi, d, N, nU
         self.Gpos = np.ascontiguousarray(Gam[:, :3, :])  # (N, 3, 3N_c) position sensitivities
         self.first = Phi[0], Gam[0][:, :3], d[0]  # the first node: one env step, x₁ = Φ₀x₀ + B₀u₀ + d₀
@@ -369,6 +385,15 @@ class _TranslationQP:
         """U = T F: the thrusts commands F (3N_c, or 3) realise."""
         return F if self.M is None else (F.reshape(-1, 3) @ self.M.T).reshape(F.shape)
 
+    def keep_out_radii(self, directions: np.ndarray) -> np.ndarray:
+        """The radius (m) each node keeps, from its direction from the chief (N, 3, unit): the
+        keep-out radius plus the margin, widened towards the flank margin with the angle from the
+        port's direction (`MPCConfig.keep_out_flank_margin`)."""
+        if not self.flank_extra:
+            return np.full(len(directions), self.rho)
+        angle = np.arccos(np.clip(directions @ self.port_direction, -1.0, 1.0))
+        return self.rho + self.flank_extra * np.clip(angle / self.cone - 1.0, 0.0, 1.0)
+
     def reset(self):
         self.plan.controls, self.plan.age, self.nodes = None, 0.0, None
 
@@ -384,7 +409,7 @@ class _TranslationQP:
         a = np.where(norms > 1e-6, ref / np.maximum(norms, 1e-12), fallback)
         qp.g[:nU] = self._to_commands(self.G @ x0 + self.g0)
         qp.At[:nU, :N] = self._to_commands(np.einsum("ki,kia->ak", a, self.Gpos))
-        qp.lba[:N] = self.rho - np.einsum("ki,ki->k", a, free[:, :3])
+        qp.lba[:N] = self.keep_out_radii(a) - np.einsum("ki,ki->k", a, free[:, :3])
         bound = np.maximum(self.vmax, np.abs(x0[3:6])[None, :] - self.brake).reshape(-1)
         vfree = free[:, 3:6].reshape(-1)
         qp.lba[N:] = -bound - vfree

@@ -82,6 +82,7 @@ TARGET_COVERAGE_SPEED = 0.05  # m/s, their top speed
 # The controllers that label demonstrations: the paper's MPC (nominal model), the MPC planning on
 # each episode's true plant, a fast PD reference.
 EXPERTS = ("mpc", "mpc_privileged", "pd")
+MAX_FLANK_MARGIN = 2.0  # m: an expert's flank margin beyond this would leave most coverage starts inside its berth
 REPO_ID_PATTERN = re.compile(r"^[A-Za-z0-9][\w.-]*/[A-Za-z0-9][\w.-]*$")
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": (dyn.STATE_DIM,), "names": list(dyn.STATE_NAMES)},
@@ -115,6 +116,9 @@ class RecordingSettings:
     # The MPC expert's clearance (m) beyond the chief's keep-out sphere (None: `MPCConfig`'s 0.1 m):
     # a wider berth in the labels leaves room for the learner's path errors.
     expert_keep_out_margin: float | None = None
+    # Its clearance (m) on the chief's flank, away from the approach corridor round the port
+    # (None: the same as at the port; `MPCConfig.keep_out_flank_margin`).
+    expert_keep_out_flank_margin: float | None = None
 
     def __post_init__(self):
         if self.dart_sigma and any(self.action_noise_std):
@@ -125,20 +129,30 @@ class RecordingSettings:
             if not 0 <= self.expert_keep_out_margin < room:
                 raise ValueError(f"expert_keep_out_margin must be in [0, {room:.3f}) m (the docking port is that far "
                                  f"outside the keep-out sphere), got {self.expert_keep_out_margin!r}")
-            if not self.expert.startswith("mpc"):
-                raise ValueError(f"expert_keep_out_margin is an MPC expert's setting, the expert is {self.expert!r}")
+        flank = self.expert_keep_out_flank_margin
+        if flank is not None and not (math.isfinite(flank) and 0 <= flank <= MAX_FLANK_MARGIN):
+            raise ValueError(f"expert_keep_out_flank_margin must be in [0, {MAX_FLANK_MARGIN}] m, got {flank!r}")
+        given = self.expert_options()
+        if given and not self.expert.startswith("mpc"):
+            raise ValueError(f"expert_{next(iter(given))} is an MPC expert's setting, the expert is {self.expert!r}")
+
+    def expert_options(self) -> dict:
+        """The options given for the expert (`MPCConfig` fields: keep_out_margin, keep_out_flank_margin)."""
+        given = {"keep_out_margin": self.expert_keep_out_margin, "keep_out_flank_margin": self.expert_keep_out_flank_margin}
+        return {k: v for k, v in given.items() if v is not None}
 
     @property
     def digest(self) -> str:
         """What keys the parts recorded with these settings (`provenance.settings_digest`); a zero
-        `target_coverage` or `dart_sigma`, an empty `randomize` and no `expert_keep_out_margin` are
+        `target_coverage` or `dart_sigma`, an empty `randomize` and no expert margins are
         left out, so parts recorded before those fields keep their key."""
         fields = asdict(self)
         for name in ("target_coverage", "randomize", "dart_sigma"):
             if not fields[name]:
                 del fields[name]
-        if fields["expert_keep_out_margin"] is None:
-            del fields["expert_keep_out_margin"]
+        for name in ("expert_keep_out_margin", "expert_keep_out_flank_margin"):
+            if fields[name] is None:
+                del fields[name]
         return settings_digest(fields)
 
     def make_env(self):
@@ -246,14 +260,14 @@ def parse_randomize(items: list[str]) -> dict:
     return {key: list(span) for key, span in randomization.ranges(spans).items()}
 
 
-def make_expert(name: str, env, keep_out_margin: float | None = None):
-    """The expert controller by name (one of `EXPERTS`), from the controller registry; an MPC
-    expert with `keep_out_margin` (m) keeps that clearance beyond the keep-out sphere."""
+def make_expert(name: str, env, **options):
+    """The expert controller by name (one of `EXPERTS`), from the controller registry, with
+    `options` (`RecordingSettings.expert_options`: an MPC's keep-out margins, m)."""
     from ..controllers.registry import make_controller
 
     if name not in EXPERTS:
         raise ValueError(f"expert must be one of {EXPERTS}, got {name!r}")
-    return make_controller(name, env, **({} if keep_out_margin is None else {"keep_out_margin": keep_out_margin}))
+    return make_controller(name, env, **options)
 
 
 def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: Path, repo_id: str,
@@ -274,7 +288,7 @@ def record_part(jobs: list[EpisodeJob], settings: RecordingSettings, part_dir: P
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
     env = settings.make_env()
-    expert = make_expert(settings.expert, env, settings.expert_keep_out_margin)
+    expert = make_expert(settings.expert, env, **settings.expert_options())
     tmp = part_dir.with_name(part_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=FEATURES, root=tmp, use_videos=False)
@@ -749,6 +763,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--expert-keep-out-margin", type=float, default=None, metavar="M",
                    help="the MPC expert plans to stay M m beyond the chief's keep-out sphere (default: its own "
                         "0.1 m); below the port's own clearance")
+    p.add_argument("--expert-keep-out-flank-margin", type=float, default=None, metavar="M",
+                   help="the MPC expert's margin on the chief's flank, more than 60° from the port's direction (it "
+                        "goes linearly from --expert-keep-out-margin at 30°); default: the same as at the port")
     p.add_argument("--obs-noise-std", type=float, default=0.0, help="sensor noise std on every state component")
     p.add_argument("--action-noise-std", type=float, nargs=2, default=(0.0, 0.0), metavar=("THRUST", "TORQUE"),
                    help="Gaussian noise on the EXECUTED action (N/kg, N·m); the clean expert action is recorded")
@@ -827,9 +844,11 @@ def parse_args(argv=None) -> argparse.Namespace:
             max_initial_rate=args.max_initial_rate, coverage_steps=args.coverage_steps,
             coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed,
             target_coverage=args.target_coverage, randomize=randomize, dart_sigma=args.dart_sigma,
-            expert_keep_out_margin=args.expert_keep_out_margin)
+            expert_keep_out_margin=args.expert_keep_out_margin,
+            expert_keep_out_flank_margin=args.expert_keep_out_flank_margin)
     except ValueError as e:
-        p.error(f"--expert-keep-out-margin: {e}")
+        flag = "--expert-keep-out-flank-margin" if "expert_keep_out_flank_margin" in str(e) else "--expert-keep-out-margin"
+        p.error(f"{flag}: {e}")
     try:
         env = args.settings.make_env().unwrapped
     except ValueError as e:

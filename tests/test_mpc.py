@@ -198,6 +198,26 @@ def test_options_are_validated(env):
         MPCExpert.from_env(env, keep_out_margin=0.5)  # 1.5 m > |r̂| = 1.445 m
 
 
+def test_the_flank_margin_widens_with_the_angle_from_the_port(env):
+    """keep_out_flank_margin: a node within the approach cone (30°) keeps keep_out_margin, one
+    beyond twice the cone the flank margin, linear in the angle between (45° is half-way); refused
+    when negative or not finite, naming the field."""
+    qp = MPCExpert.from_env(env, keep_out_margin=0.3, keep_out_flank_margin=0.9)._trans
+    port = np.asarray(env.unwrapped.target_position) / np.linalg.norm(env.unwrapped.target_position)
+    side = np.cross(port, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    angles = np.radians([0.0, 20.0, 30.0, 45.0, 60.0, 120.0, 180.0])
+    directions = np.cos(angles)[:, None] * port + np.sin(angles)[:, None] * side
+    radius = env.unwrapped.keep_out_radius
+    np.testing.assert_allclose(qp.keep_out_radii(directions), radius + np.array([0.3, 0.3, 0.3, 0.6, 0.9, 0.9, 0.9]))
+    assert np.all(MPCExpert.from_env(env)._trans.keep_out_radii(directions) == radius + 0.1)  # no flank margin
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="keep_out_flank_margin must be finite and >= 0"):
+            MPCExpert.from_env(env, keep_out_flank_margin=bad)
+    with pytest.raises(ValueError, match="approach_cone_deg must be in"):
+        MPCExpert.from_env(env, approach_cone_deg=90)
+
+
 def test_first_label_after_reset_is_a_converged_solve(env):
     """A cold expert (DAgger segments start from `reset()`) iterates its first attitude solve:
     from a tumbling start its first torque matches a 200-iteration solve, where a single

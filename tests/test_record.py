@@ -125,6 +125,11 @@ def test_killed_recorder_resumes_from_its_parts(tmp_path):
     (["--expert-keep-out-margin", "0.5"], "expert_keep_out_margin must be in [0, 0.445) m"),
     (["--expert-keep-out-margin", "nan"], "expert_keep_out_margin must be in"),
     (["--expert", "pd", "--expert-keep-out-margin", "0.2"], "an MPC expert's setting, the expert is 'pd'"),
+    (["--expert-keep-out-flank-margin", "-0.1"],
+     "--expert-keep-out-flank-margin: expert_keep_out_flank_margin must be in [0, 2.0] m, got -0.1"),
+    (["--expert-keep-out-flank-margin", "inf"], "expert_keep_out_flank_margin must be in [0, 2.0] m, got inf"),
+    (["--expert", "pd", "--expert-keep-out-flank-margin", "0.6"],
+     "expert_keep_out_flank_margin is an MPC expert's setting, the expert is 'pd'"),
 ])
 def test_bad_arguments_are_clear_errors(argv, match, capsys, tmp_path):
     (tmp_path / "file").write_text("")
@@ -203,31 +208,43 @@ def test_an_expert_option_goes_through_the_controller_registry():
 
     env = rec.RecordingSettings().make_env()
     for name in ("mpc", "mpc_privileged"):
-        assert rec.make_expert(name, env, 0.3).config.keep_out_margin == 0.3
-        assert rec.make_expert(name, env).config.keep_out_margin == 0.1  # MPCConfig's default
+        config = rec.make_expert(name, env, **rec.RecordingSettings(
+            expert=name, expert_keep_out_margin=0.3, expert_keep_out_flank_margin=0.6).expert_options()).config
+        assert (config.keep_out_margin, config.keep_out_flank_margin) == (0.3, 0.6)
+        config = rec.make_expert(name, env).config
+        assert (config.keep_out_margin, config.keep_out_flank_margin) == (0.1, None)  # MPCConfig's defaults
     with pytest.raises(ValueError, match=r"controller 'pd' takes no option keep_out_margin \(its options: none\)"):
-        rec.make_expert("pd", env, 0.3)
-    with pytest.raises(ValueError, match=r"controller 'mpc' takes no option horizon_s \(its options: keep_out_margin\)"):
+        rec.make_expert("pd", env, keep_out_margin=0.3)
+    with pytest.raises(ValueError, match=r"controller 'mpc' takes no option horizon_s "
+                                         r"\(its options: keep_out_margin, keep_out_flank_margin\)"):
         make_controller("mpc", env, horizon_s=5)
 
 
 def test_the_expert_keeps_its_keep_out_margin_round_the_chief(tmp_path):
     """From behind the chief the MPC goes round it to the port: by default it skims its planning
-    margin (0.1 m), with --expert-keep-out-margin 0.3 it keeps 0.3 m; the recorded settings say so
-    and key the parts apart."""
+    margin (0.1 m), with --expert-keep-out-margin 0.3 it keeps 0.3 m, and with a flank margin of
+    0.6 it keeps 0.6 m wherever it is more than 60° from the port's direction, yet still docks;
+    the recorded settings say so and key the parts apart."""
     behind = [0.3, -2.0, 0.2, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0]  # the far side from the port (+y), at rest
-    clearance = {}
-    for margin in (None, 0.3):
-        settings = rec.RecordingSettings(expert="mpc", expert_keep_out_margin=margin)
+    port = np.asarray(TASK.target_position) / np.linalg.norm(TASK.target_position)
+    clearance, flank = {}, {}
+    for margins in ((None, None), (0.3, None), (0.3, 0.6)):
+        settings = rec.RecordingSettings(expert="mpc", expert_keep_out_margin=margins[0],
+                                         expert_keep_out_flank_margin=margins[1])
         env = settings.make_env()
-        traj = rollout(env, rec.make_expert("mpc", env, margin), seed=0, options={"initial_state": behind},
-                       max_steps=300)  # round the chief by step ~140, near the port by ~260
-        clearance[margin] = np.linalg.norm(traj.states[:, :3], axis=1).min() - TASK.keep_out_radius
+        traj = rollout(env, rec.make_expert("mpc", env, **settings.expert_options()), seed=0,
+                       options={"initial_state": behind}, max_steps=300)  # round the chief by ~140, near the port by ~260
+        r = np.linalg.norm(traj.states[:, :3], axis=1)
+        angle = np.degrees(np.arccos(traj.states[:, :3] @ port / r))
+        clearance[margins], flank[margins] = r.min() - TASK.keep_out_radius, r[angle > 60].min() - TASK.keep_out_radius
         assert np.linalg.norm(traj.states[-1, :3] - TASK.target_position) < 0.2  # it reached the port
-    assert 0.05 < clearance[None] < 0.15 and 0.27 < clearance[0.3] < 0.35, clearance
+    assert 0.05 < clearance[None, None] < 0.15 and 0.27 < clearance[0.3, None] < 0.35, clearance
+    assert 0.57 < flank[0.3, 0.6] < 0.65 and flank[0.3, None] < 0.35, flank
     assert rec.RecordingSettings(expert="mpc", expert_keep_out_margin=0.3).digest != rec.RecordingSettings().digest
-    assert "expert_keep_out_margin" not in rec.RecordingSettings().digest  # older parts keep their keys
+    assert rec.RecordingSettings(expert="mpc", expert_keep_out_margin=0.3, expert_keep_out_flank_margin=0.6).digest \
+        != rec.RecordingSettings(expert="mpc", expert_keep_out_margin=0.3).digest
+    assert "expert_keep_out" not in rec.RecordingSettings().digest  # older parts keep their keys
     root = tmp_path / "ds"
     rec.main(["--repo-id", REPO, "--root", str(root), "--num-episodes", "0", "--coverage-episodes", "1",
-              "--coverage-steps", "5", "--expert-keep-out-margin", "0.3"])
-    assert rec.load_settings(root).expert_keep_out_margin == 0.3
+              "--coverage-steps", "5", "--expert-keep-out-margin", "0.3", "--expert-keep-out-flank-margin", "0.6"])
+    assert (rec.load_settings(root).expert_keep_out_margin, rec.load_settings(root).expert_keep_out_flank_margin) == (0.3, 0.6)

@@ -161,7 +161,7 @@ def _rl(env, checkpoint):
     return load_controller(checkpoint)
 
 
-MPC_OPTIONS = ("keep_out_margin",)  # m beyond the keep-out sphere the plan keeps (`MPCConfig`)
+MPC_OPTIONS = ("keep_out_margin", "keep_out_flank_margin")  # m beyond the keep-out sphere the plan keeps (`MPCConfig`)
 CONTROLLERS: dict[str, ControllerSpec] = {
     "mpc": ControllerSpec(_mpc, "MPC", options=MPC_OPTIONS),
     "mpc_privileged": ControllerSpec(_mpc_privileged, "MPC (true plant)", options=MPC_OPTIONS),
