@@ -173,13 +173,18 @@ class RecordingSettings:
 class EpisodeJob:
     """One episode to record: `key` names its part and its metadata line; it starts from
     `reset(seed)` or, if given, from `initial_state` (and on the plant `plant`, an
-    ``info["plant"]`` dict, instead of the one the seed draws), and runs at most `steps` steps."""
+    ``info["plant"]`` dict, instead of the one the seed draws), and runs at most `steps` steps.
+    `lead_in`: (observation, reward) of the steps a learner flew just before `initial_state`,
+    oldest first (a DAgger segment of a policy with history): the expert labels them in turn
+    without executing anything, and they are the episode's first frames, so that the history
+    the segment's own frames see is the learner's (`ILSRDConfig.history_steps`)."""
 
     key: str
     seed: int
     initial_state: tuple[float, ...] | None = None
     steps: int | None = None
     plant: dict | None = None
+    lead_in: tuple[tuple[tuple[float, ...], float], ...] = ()
 
 
 def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.ndarray:
@@ -330,11 +335,38 @@ class _ExecutionNoise:
     def reset(self) -> None:
         self.expert.reset()
 
+    def label_only(self, observed_state: np.ndarray) -> np.ndarray:
+        """The expert's label for a state it does not fly from (a lead-in step); nothing executed."""
+        self.label = self.expert.act(observed_state)
+        return self.label
+
     def act(self, observed_state: np.ndarray) -> np.ndarray:
         self.label = self.expert.act(observed_state)
         if not self.noise.any():
             return self.label
         return np.clip(self.label + self.noise * self.rng.standard_normal(6), self.low, self.high)
+
+
+class _LeadIn:
+    """`controller` (an `_ExecutionNoise`) that, at its first step after `reset`, first labels
+    the lead-in observations in turn (each written by `write` as a frame, the reward the learner
+    got there with it) and then acts: the expert's plan is warm from the learner's path."""
+
+    def __init__(self, controller: _ExecutionNoise, lead_in, write):
+        self.controller, self.lead_in, self.write, self.pending = controller, lead_in, write, True
+
+    def reset(self) -> None:
+        self.controller.reset()
+        self.pending = True
+
+    def act(self, observed_state: np.ndarray) -> np.ndarray:
+        if self.pending:
+            self.pending = False
+            for i, (observation, reward) in enumerate(self.lead_in):
+                observation = np.asarray(observation, np.float32)  # as the env gave it
+                self.controller.label_only(observation)
+                self.write(i, observation, None, reward, False, False, {})
+        return self.controller.act(observed_state)
 
 
 def _record_episode(ds, env, expert, job: EpisodeJob, settings: RecordingSettings, position: int) -> dict:
@@ -347,7 +379,7 @@ def _record_episode(ds, env, expert, job: EpisodeJob, settings: RecordingSetting
     controller = _ExecutionNoise(expert, settings.execution_noise_std(base.action_high),
                                  np.random.default_rng([job.seed, 1]), base.action_low, base.action_high)
     steps = settings.episode_steps if job.steps is None else job.steps
-    bar = tqdm(total=steps, desc=job.key, unit="step", leave=False, position=position, mininterval=1.0, disable=None)
+    bar = tqdm(total=len(job.lead_in) + steps, desc=job.key, unit="step", leave=False, position=position, mininterval=1.0, disable=None)
 
     def write_frame(i, observation, action, reward, terminated, truncated, info) -> None:
         ds.add_frame({"observation.state": observation,
@@ -358,11 +390,14 @@ def _record_episode(ds, env, expert, job: EpisodeJob, settings: RecordingSetting
 
     options = {"initial_state": None if job.initial_state is None else np.asarray(job.initial_state),
                "plant": job.plant}
-    traj = rollout(env, controller, seed=job.seed, options=options, max_steps=steps, on_step=write_frame)
+    traj = rollout(env, _LeadIn(controller, job.lead_in, write_frame) if job.lead_in else controller,
+                   seed=job.seed, options=options, max_steps=steps, on_step=write_frame)
     bar.close()
     ds.save_episode()
     m = metrics.episode_metrics(traj.states, traj.actions, metrics.DockingTask.from_env(env))
-    return {"key": job.key, "seed": job.seed, "length": len(traj.actions), "initial_state": traj.states[0].tolist(),
+    lead_in = {"lead_in": len(job.lead_in)} if job.lead_in else {}
+    return {"key": job.key, "seed": job.seed, "length": len(job.lead_in) + len(traj.actions), **lead_in,
+            "initial_state": traj.states[0].tolist(),
             "expert": settings.expert, "plant": base.plant, "status": traj.status, "docked": m["success"], "dock_step": m["dock_step"], "cs": m["cs"],
             "sec": m["sec"], "ttp": m["ttp"], "trp": m["trp"], "esr": m["esr"],
             "solver_failures": int(getattr(expert, "solver_failures", 0))}

@@ -155,13 +155,20 @@ def test_the_trace_of_a_history_policy_is_its_dense_chunk(prediction):
     assert policy._traced
 
 
-def test_lerobot_train_with_history_acts_in_closed_loop_and_export_refuses_it(tiny_dataset, tmp_path):
-    out = tmp_path / "train"
+@pytest.fixture(scope="module")
+def history_checkpoint(tiny_dataset, tmp_path_factory):
+    """A history_steps=2 `ilsrd` from the real lerobot-train (3 steps on the tiny dataset)."""
+    tmp = tmp_path_factory.mktemp("history")
+    out = tmp / "train"
     run([BIN / "lerobot-train", "--policy.type=ilsrd", "--policy.history_steps=2", f"--dataset.repo_id={REPO}",
          f"--dataset.root={tiny_dataset}", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
          "--num_workers=0", "--steps=3", "--batch_size=4", "--save_freq=3", "--policy.chunk_size=6",
-         "--policy.chunk_stride=2", f"--output_dir={out}"], tmp_path)
-    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+         "--policy.chunk_stride=2", f"--output_dir={out}"], tmp)
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
+def test_lerobot_train_with_history_acts_in_closed_loop_and_export_refuses_it(history_checkpoint, tmp_path):
+    checkpoint = history_checkpoint
     controller = PolicyController(checkpoint)
     assert controller.policy.config.history_steps == 2 and controller.policy.model.history_proj is not None
     traj = rollout(gym.make("SpacecraftDocking-v0", max_episode_steps=30), controller, seed=3)
@@ -170,3 +177,54 @@ def test_lerobot_train_with_history_acts_in_closed_loop_and_export_refuses_it(ti
     res = cli("ilsrd-export", "--policy-path", checkpoint, "--output-dir", tmp_path / "onnx", cwd=tmp_path)
     assert "history_steps=2" in error_line(res, "ilsrd-export") and res.returncode == 1
     assert not (tmp_path / "onnx").exists()
+
+
+def test_a_dagger_segment_begins_with_the_history_its_rollout_flew(history_checkpoint, tmp_path):
+    """DAgger for a history policy: each segment's first k frames are the k observations its
+    policy acted on before the visited state (the rollout rerun alone is the oracle), with the
+    rewards it got there and the labels of the expert run over them in turn (a fresh expert fed
+    them is the oracle), so LeRobot serves the segment's first own frame the policy's past, not a
+    pad. A visit at the rollout's start has none; the lead-in keys the segments apart."""
+    import argparse
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_ilsrd.dataset_tools import record as rec
+    from lerobot_ilsrd.workflows import dagger
+
+    k = dagger.history_steps(history_checkpoint)
+    assert k == 2
+    settings = rec.RecordingSettings(expert="mpc", episode_steps=30)
+    visits = dagger.visited_states(history_checkpoint, settings, [500_000], steps=12, every=5, lead_in=k)
+    assert [v.step for v in visits] == [0, 5, 10] and [len(v.lead_in) for v in visits] == [0, 2, 2]
+    flown = rollout(settings.make_env(), PolicyController(history_checkpoint), seed=500_000, max_steps=12)
+    for v in visits[1:]:
+        np.testing.assert_array_equal([o for o, _ in v.lead_in], flown.observations[v.step - k:v.step])
+        np.testing.assert_array_equal([r for _, r in v.lead_in], flown.rewards[v.step - k:v.step])
+        np.testing.assert_array_equal(v.state, flown.states[v.step])
+
+    args = argparse.Namespace(rollout_steps=12, label_every=5, segment_steps=4)
+    jobs = dagger.segment_jobs(visits, 1, "0" * 16, args, lead_in=k)
+    assert jobs[1].key != dagger.segment_jobs(visits, 1, "0" * 16, args)[1].key
+    root = tmp_path / "ds"
+    rec.create_root(root, REPO, settings)
+    assert rec.run_jobs(REPO, root, jobs, settings) == 3
+    metas = rec.recorded_episodes(root)
+    assert [m["length"] for m in metas] == [4, 6, 6] and [m.get("lead_in") for m in metas] == [None, 2, 2]
+    ds = LeRobotDataset(REPO, root=root, delta_timestamps={"observation.state": [-0.2, -0.1, 0.0]})
+    env = settings.make_env()
+    for e, v in ((1, visits[1]), (2, visits[2])):
+        first = ds.meta.episodes[e]["dataset_from_index"]
+        expert = rec.make_expert("mpc", env)
+        expert.reset()
+        labels = np.clip([expert.act(np.float32(o)) for o, _ in v.lead_in], env.unwrapped.action_low,
+                         env.unwrapped.action_high).astype(np.float32)
+        frames = [ds[first + i] for i in range(k)]
+        np.testing.assert_allclose(np.stack([f["action"].numpy() for f in frames]), labels, rtol=1e-6, atol=1e-7)
+        np.testing.assert_array_equal([f["next.reward"].item() for f in frames],
+                                      np.float32([r for _, r in v.lead_in]))
+        own = ds[first + k]  # the segment's first own frame: its past is the rollout's, no pad
+        assert not own["observation.state_is_pad"].any()
+        np.testing.assert_array_equal(own["observation.state"][:k].numpy(),
+                                      np.float32([o for o, _ in v.lead_in]))
+        assert np.allclose(metas[e]["initial_state"], v.state)

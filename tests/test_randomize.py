@@ -315,13 +315,13 @@ def test_dagger_labels_segments_on_their_rollouts_plants(tmp_path):
     visited = []
     for seed in (500_000, 500_001):  # as `visited_states` gives them: a rollout's states and its plant
         _, info = env.reset(seed=seed)
-        visited.append((seed, 10, env.unwrapped.state, info["plant"]))
+        visited.append(dagger.Visit(seed, 10, env.unwrapped.state, info["plant"]))
     jobs = dagger.segment_jobs(visited, 1, "0" * 16, args, settings.digest)
     assert jobs[0].key != dagger.segment_jobs(visited, 1, "0" * 16, args)[0].key
     assert rec.run_jobs(REPO, root, jobs, settings) == 2
-    for meta, (_, _, state, plant) in zip(rec.recorded_episodes(root), visited):
-        assert meta["expert"] == "mpc_privileged" and meta["plant"] == plant and meta["length"] == 8
-        assert np.allclose(meta["initial_state"], state)
+    for meta, visit in zip(rec.recorded_episodes(root), visited):
+        assert meta["expert"] == "mpc_privileged" and meta["plant"] == visit.plant and meta["length"] == 8
+        assert np.allclose(meta["initial_state"], visit.state) and "lead_in" not in meta
 
 
 def test_dagger_validation_flies_the_rollouts_plants_and_counts_collisions(checkpoint, tmp_path):

@@ -14,7 +14,10 @@ The output dir can move, alone or with the dataset (checkpoints are recorded rel
 dataset both absolutely and relative to it).
 A segment's key names the policy rolled out, the settings that shape segments, the round, the
 rollout seed and the step, so labelling resumes through the recorder and a new policy adds new
-segments.
+segments. For a policy with history (`history_steps` k), each segment begins with the k steps the
+rollout flew before its state (the policy's observations, labelled by the expert in turn, not
+flown again), so the segment's frames see the history the policy saw in closed loop rather than
+the padded start of an episode.
 
 The dataset's recording settings decide the rollouts' env and the labelling, except where
 ``--expert`` (e.g. ``mpc_privileged``, the MPC planning on the true plant), ``--randomize``
@@ -34,6 +37,7 @@ import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -77,11 +81,26 @@ def labelling_settings(recorded, args: argparse.Namespace):
     return replace(recorded, **{k: v for k, v in given.items() if v is not None})
 
 
-def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int,
-                   every: int) -> list[tuple[int, int, np.ndarray, dict]]:
-    """(rollout seed, step, true state, the rollout's plant) every `every` steps along policy
-    rollouts from `seeds`, all stepped together as lerobot-eval's vector envs (terminal states of
-    crashes and divergences dropped)."""
+class Visit(NamedTuple):
+    """A state a policy rollout visited: its seed and step, the true state, the rollout's plant,
+    and the (observation, reward) of the `history_steps` steps before it (fewer near the start)."""
+
+    seed: int
+    step: int
+    state: np.ndarray
+    plant: dict
+    lead_in: tuple = ()
+
+
+def history_steps(checkpoint: Path) -> int:
+    """The past steps the checkpoint's policy conditions on (`ILSRDConfig.history_steps`; 0 for others)."""
+    return int(json.loads((checkpoint / "config.json").read_text()).get("history_steps", 0))
+
+
+def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int, every: int, lead_in: int = 0) -> list[Visit]:
+    """The states every `every` steps along policy rollouts from `seeds`, all stepped together as
+    lerobot-eval's vector envs (terminal states of crashes and divergences dropped), each with the
+    `lead_in` steps before it."""
     from ..envs.rollout import rollout_batch
     from ..controllers.policy import PolicyController
 
@@ -90,24 +109,28 @@ def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int,
     out = []
     for seed, traj, env in zip(seeds, trajs, envs):
         last = len(traj.states) - 1 if traj.status in ("crashed", "diverged") else None
-        out.extend((seed, t, traj.states[t], env.unwrapped.plant) for t in range(0, len(traj.states), every)
-                   if t != last)
+        steps = [(tuple(o.tolist()), float(r)) for o, r in zip(traj.observations, traj.rewards)]
+        out.extend(Visit(seed, t, traj.states[t], env.unwrapped.plant, tuple(steps[max(0, t - lead_in):t]))
+                   for t in range(0, len(traj.states), every) if t != last)
     return out
 
 
-def segment_jobs(states: list[tuple[int, int, np.ndarray, dict]], round_: int, policy_digest: str, args,
-                 labelling: str | None = None) -> list:
-    """The expert segments from visited states, each on its rollout's plant, keyed by the policy
-    rolled out, the settings that shape the segments (with `labelling`, the digest of labelling
-    settings other than the dataset's), the round, the rollout seed and the step."""
+def segment_jobs(visits: list[Visit], round_: int, policy_digest: str, args, labelling: str | None = None,
+                 lead_in: int = 0) -> list:
+    """The expert segments from visited states, each on its rollout's plant and after its lead-in,
+    keyed by the policy rolled out, the settings that shape the segments (with `labelling`, the
+    digest of labelling settings other than the dataset's; `lead_in`, the policy's history steps),
+    the round, the rollout seed and the step."""
     from ..dataset_tools.record import EpisodeJob
 
     shape = settings_digest({"rollout_steps": args.rollout_steps, "label_every": args.label_every,
-                             "segment_steps": args.segment_steps, **({"labelling": labelling} if labelling else {})})[:6]
-    return [EpisodeJob(f"dagger-r{round_:02d}-p{policy_digest[:8]}-{shape}-s{seed}-t{t:05d}",
-                       seed=int(np.random.SeedSequence([seed, t]).generate_state(1)[0]),
-                       initial_state=tuple(state.tolist()), steps=args.segment_steps, plant=plant)
-            for seed, t, state, plant in states]
+                             "segment_steps": args.segment_steps, **({"labelling": labelling} if labelling else {}),
+                             **({"lead_in": lead_in} if lead_in else {})})[:6]
+    return [EpisodeJob(f"dagger-r{round_:02d}-p{policy_digest[:8]}-{shape}-s{v.seed}-t{v.step:05d}",
+                       seed=int(np.random.SeedSequence([v.seed, v.step]).generate_state(1)[0]),
+                       initial_state=tuple(v.state.tolist()), steps=args.segment_steps, plant=v.plant,
+                       lead_in=v.lead_in)
+            for v in visits]
 
 
 def validation_score(checkpoint: Path, first_seed: int, episodes: int, steps: int, out: Path,
@@ -153,8 +176,9 @@ def train_round(r: int, checkpoint: Path, digest: str, settings, args, labelling
     from ..dataset_tools import record as rec
 
     seeds = [args.seed + ROUND_SEED_STRIDE * r + i for i in range(args.rollouts)]
-    jobs = segment_jobs(visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every),
-                        r, digest, args, labelling)
+    k = history_steps(checkpoint)
+    jobs = segment_jobs(visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every, k),
+                        r, digest, args, labelling, k)
     new = len({j.key for j in jobs} - rec.completed_keys(args.dataset_root))
     n = rec.run_jobs(args.repo_id, args.dataset_root, jobs, settings, args.workers,
                      max(1, len(jobs) // (2 * args.workers)), args.backend, args.ray_address)
