@@ -341,7 +341,7 @@ class _ExecutionNoise:
         return self.label
 
     def act(self, observed_state: np.ndarray) -> np.ndarray:
-        self.label = self.expert.act(observed_state)
+        self.label_only(observed_state)
         if not self.noise.any():
             return self.label
         return np.clip(self.label + self.noise * self.rng.standard_normal(6), self.low, self.high)
@@ -379,7 +379,8 @@ def _record_episode(ds, env, expert, job: EpisodeJob, settings: RecordingSetting
     controller = _ExecutionNoise(expert, settings.execution_noise_std(base.action_high),
                                  np.random.default_rng([job.seed, 1]), base.action_low, base.action_high)
     steps = settings.episode_steps if job.steps is None else job.steps
-    bar = tqdm(total=len(job.lead_in) + steps, desc=job.key, unit="step", leave=False, position=position, mininterval=1.0, disable=None)
+    bar = tqdm(total=len(job.lead_in) + steps, desc=job.key, unit="step", leave=False, position=position,
+               mininterval=1.0, disable=None)
 
     def write_frame(i, observation, action, reward, terminated, truncated, info) -> None:
         ds.add_frame({"observation.state": observation,

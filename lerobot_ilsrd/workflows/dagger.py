@@ -109,8 +109,9 @@ def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int, eve
     out = []
     for seed, traj, env in zip(seeds, trajs, envs):
         last = len(traj.states) - 1 if traj.status in ("crashed", "diverged") else None
-        steps = [(tuple(o.tolist()), float(r)) for o, r in zip(traj.observations, traj.rewards)]
-        out.extend(Visit(seed, t, traj.states[t], env.unwrapped.plant, tuple(steps[max(0, t - lead_in):t]))
+        out.extend(Visit(seed, t, traj.states[t], env.unwrapped.plant,
+                         tuple((tuple(traj.observations[i].tolist()), float(traj.rewards[i]))
+                               for i in range(max(0, t - lead_in), t)))
                    for t in range(0, len(traj.states), every) if t != last)
     return out
 
