@@ -26,10 +26,10 @@ demo: install
 	$(PY) -m lerobot_ilsrd.workflows.demo
 
 # The robust recipe end to end (chosen on validation seeds): randomised plants, the privileged MPC
-# labelling 0.3 m beyond the keep-out sphere, no DART.
+# labelling 0.3 m beyond the keep-out sphere near the port's axis and 1.0 m on the chief's flank, no DART.
 demo-robust: install
 	$(PY) -m lerobot_ilsrd.workflows.demo --output-dir outputs/demo-robust --randomize wide \
-		--expert mpc_privileged --dart-sigma 0 --expert-keep-out-margin 0.3
+		--expert mpc_privileged --dart-sigma 0 --expert-keep-out-margin 0.3 --expert-keep-out-flank-margin 1.0
 
 # The demo once per training seed (1000, 2000, 3000), then outputs/demo_seeds/summary.md.
 demo-seeds: install

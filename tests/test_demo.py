@@ -46,3 +46,17 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
     assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 6
     other = demo(out, "--seed", "7")
     assert other.returncode != 0 and "--seed (1000 there, 7 now)" in other.stderr
+
+
+def test_make_demo_robust_runs_the_chosen_recipe():
+    """The Makefile's `demo-robust` line parses as the demo's flags, the flank berth among them."""
+    import shlex
+    from pathlib import Path
+
+    from lerobot_ilsrd.workflows.demo import parse_args
+
+    lines = (Path(__file__).parents[1] / "Makefile").read_text().split("\ndemo-robust:", 1)[1].split("\n\n", 1)[0]
+    flags = shlex.split(lines.replace("\\\n", " ").split("lerobot_ilsrd.workflows.demo", 1)[1])
+    args = parse_args(flags)
+    assert (args.randomize, args.expert, args.dart_sigma) == (["wide"], "mpc_privileged", 0.0)
+    assert (args.expert_keep_out_margin, args.expert_keep_out_flank_margin) == (0.3, 1.0)

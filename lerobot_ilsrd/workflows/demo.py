@@ -12,9 +12,10 @@
    rates with both readings of "docked", the table in the paper's layout, the error figure).
 
 The robust recipe (`make demo-robust`: `--randomize wide --expert mpc_privileged --dart-sigma 0
---expert-keep-out-margin 0.3`, chosen on validation seeds) records and labels on per-episode
-randomised plants, with the MPC planning on each episode's true plant 0.3 m beyond the keep-out
-sphere; DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
+--expert-keep-out-margin 0.3 --expert-keep-out-flank-margin 1.0`, chosen on validation seeds)
+records and labels on per-episode randomised plants, with the MPC planning on each episode's true
+plant 0.3 m beyond the keep-out sphere near the port's axis and 1.0 m beyond it on the chief's
+flank; DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
 benchmark) the nominal one. `--dart-sigma` adds DART noise to the expert's executed actions.
 
 Seeds (see `dataset_tools.seeds`): recording, coverage, DAgger rollouts, validation (DAgger's
@@ -165,6 +166,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--expert-keep-out-margin", type=float, default=None, metavar="M",
                    help="the MPC expert's clearance beyond the chief's keep-out sphere, recording and DAgger "
                         "(ilsrd-record; default: the MPC's 0.1 m)")
+    p.add_argument("--expert-keep-out-flank-margin", type=float, default=None, metavar="M",
+                   help="the MPC expert's clearance on the chief's flank, recording and DAgger "
+                        "(ilsrd-record; default: the keep-out margin)")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -218,7 +222,8 @@ def main(argv=None) -> None:
     out = args.output_dir
     out.mkdir(parents=True, exist_ok=True)
     settings = {k: v for k, v in vars(args).items() if k != "output_dir"}
-    for name, default in (("randomize", None), ("dart_sigma", 0.0), ("expert_keep_out_margin", None)):
+    for name, default in (("randomize", None), ("dart_sigma", 0.0), ("expert_keep_out_margin", None),
+                          ("expert_keep_out_flank_margin", None)):
         # absent at their defaults: older runs resume
         if settings[name] == default:
             del settings[name]
@@ -226,7 +231,9 @@ def main(argv=None) -> None:
     dataset = out / "dataset"
     steps = args.episode_steps
     robust = [*(["--randomize", *args.randomize] if args.randomize else []), "--dart-sigma", args.dart_sigma]
-    margin = [] if args.expert_keep_out_margin is None else ["--expert-keep-out-margin", args.expert_keep_out_margin]
+    margin = [*([] if args.expert_keep_out_margin is None else ["--expert-keep-out-margin", args.expert_keep_out_margin]),
+              *([] if args.expert_keep_out_flank_margin is None
+                else ["--expert-keep-out-flank-margin", args.expert_keep_out_flank_margin])]
 
     stages.run("record", command(
         "ilsrd-record", "--repo-id", REPO_ID, "--root", dataset, "--num-episodes", args.episodes,
