@@ -694,6 +694,22 @@ def run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: Recordi
         return _run_jobs(repo_id, root, jobs, settings, workers, group, backend, ray_address)
 
 
+class _EpisodeBar:
+    """The recorder's progress bar: episodes done, and how many of this run's docked."""
+
+    def __init__(self, bar):
+        self.bar, self.docked, self.recorded = bar, 0, 0
+
+    def add(self, metas: list[dict]) -> None:
+        self.docked += sum(bool(m["docked"]) for m in metas)
+        self.recorded += len(metas)
+        self.bar.update(len(metas))
+        self.bar.set_postfix(docked=f"{self.docked}/{self.recorded}")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def _run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: RecordingSettings,
               workers: int = 1, group: int = 1, backend: str = "local", ray_address: str | None = None) -> int:
     """`run_jobs` once the lock is held and the root checked."""
@@ -703,14 +719,12 @@ def _run_jobs(repo_id: str, root: Path, jobs: list[EpisodeJob], settings: Record
     done = completed_keys(root)
     todo = [j for j in jobs if j.key not in done]
     groups = [todo[i:i + group] for i in range(0, len(todo), group)]
-    overall = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes", unit="ep")
+    overall = _EpisodeBar(tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="episodes", unit="ep"))
     with _CtrlCCounter() as presses:
         try:
             if workers == 1 and backend == "local":
                 for g in groups:
-                    metas = record_part(g, settings, parts_dir(root) / g[0].key, repo_id)
-                    overall.update(len(metas))
-                    overall.set_postfix(docked=metas[-1]["docked"])
+                    overall.add(record_part(g, settings, parts_dir(root) / g[0].key, repo_id))
             else:
                 _record_in_workers(groups, settings, root, repo_id, workers, overall, backend, ray_address)
             overall.close()
@@ -751,8 +765,7 @@ def _record_in_workers(groups, settings, root, repo_id, workers, overall, backen
         try:
             for i, (metas, files) in parallel.run_tasks(record_part_files, tasks, workers, backend, ray_address):
                 store_part(files, parts_dir(root) / batch[i][0].key)
-                overall.update(len(metas))
-                overall.set_postfix(docked=metas[-1]["docked"])
+                overall.add(metas)
             remaining = []
         except parallel.WorkerLost:
             remaining = [g for g in batch if g[0].key not in completed_parts(root)]

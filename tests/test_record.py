@@ -86,13 +86,17 @@ def test_resume_after_interrupt_no_duplicates_no_loss(tmp_path, monkeypatch):
     assert all(np.array_equal(a[k], b[k]) for k in a)
 
 
-def test_two_workers_equal_one_worker(tmp_path):
+def test_two_workers_equal_one_worker(tmp_path, capsys):
     one, two = tmp_path / "one", tmp_path / "two"
-    rec.record(REPO, one, num_episodes=3, seed=10, settings=SETTINGS, workers=1)
-    rec.record(REPO, two, num_episodes=3, seed=10, settings=SETTINGS, workers=2)
+    bars = []
+    for root, workers in ((one, 1), (two, 2)):
+        rec.record(REPO, root, num_episodes=3, seed=10, settings=SETTINGS, workers=workers)
+        bars.append(capsys.readouterr().err)
     a, b = frames(load(one)), frames(load(two))
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert [m["seed"] for m in rec.recorded_episodes(two)] == [10, 11, 12]
+    docked = sum(m["docked"] for m in rec.recorded_episodes(two))
+    assert all(f"docked={docked}/3" in bar for bar in bars)  # the bar counts the docked episodes
 
 
 def test_killed_recorder_resumes_from_its_parts(tmp_path):
