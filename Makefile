@@ -8,7 +8,7 @@ PYTHON312 ?= $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python
 export HF_HUB_OFFLINE ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: install test demo demo-robust demo-seeds bench
+.PHONY: install test demo demo-nominal demo-seeds bench
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "error: Python 3.12 not found (set PYTHON312=/path/to/python3.12)"; exit 1; }
@@ -25,11 +25,9 @@ test: install
 demo: install
 	$(PY) -m lerobot_ilsrd.workflows.demo
 
-# The robust recipe end to end (chosen on validation seeds): randomised plants, the privileged MPC
-# labelling 0.3 m beyond the keep-out sphere near the port's axis and 1.0 m on the chief's flank, no DART.
-demo-robust: install
-	$(PY) -m lerobot_ilsrd.workflows.demo --output-dir outputs/demo-robust --randomize wide \
-		--expert mpc_privileged --dart-sigma 0 --expert-keep-out-margin 0.3 --expert-keep-out-flank-margin 1.0
+# The paper's setting, the demo's recipe until 2026-12-21: the MPC on the nominal plant, its own 0.1 m margin.
+demo-nominal: install
+	$(PY) -m lerobot_ilsrd.workflows.demo --recipe nominal --output-dir outputs/demo-nominal
 
 # The demo once per training seed (1000, 2000, 3000), then outputs/demo_seeds/summary.md.
 demo-seeds: install

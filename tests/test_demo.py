@@ -9,7 +9,7 @@ import sys
 
 from conftest import ENV
 
-TINY = ["--expert", "pd", "--randomize", "mild", "--dart-sigma", "0.05", "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
+TINY = ["--recipe", "nominal", "--expert", "pd", "--randomize", "mild", "--dart-sigma", "0.05", "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
         "--coverage-steps", "10", "--ilsrd-steps", "2", "--bc-steps", "2", "--batch-size", "4", "--dagger-rounds", "1",
         "--dagger-rollouts", "1", "--label-every", "15", "--segment-steps", "5", "--dagger-train-steps", "2",
         "--validation-episodes", "1", "--test-episodes", "1", "--workers", "1", "--num-workers", "0"]
@@ -48,15 +48,23 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
     assert other.returncode != 0 and "--seed (1000 there, 7 now)" in other.stderr
 
 
-def test_make_demo_robust_runs_the_chosen_recipe():
-    """The Makefile's `demo-robust` line parses as the demo's flags, the flank berth among them."""
+def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_setting():
+    """`make demo`'s default is the robust recipe; the Makefile's `demo-nominal` line parses as the
+    nominal one, whose settings are those of runs before recipes (so they resume)."""
     import shlex
     from pathlib import Path
 
-    from lerobot_ilsrd.workflows.demo import parse_args
+    from lerobot_ilsrd.workflows.demo import RECIPES, parse_args, run_settings
 
-    lines = (Path(__file__).parents[1] / "Makefile").read_text().split("\ndemo-robust:", 1)[1].split("\n\n", 1)[0]
-    flags = shlex.split(lines.replace("\\\n", " ").split("lerobot_ilsrd.workflows.demo", 1)[1])
-    args = parse_args(flags)
-    assert (args.randomize, args.expert, args.dart_sigma) == (["wide"], "mpc_privileged", 0.0)
-    assert (args.expert_keep_out_margin, args.expert_keep_out_flank_margin) == (0.3, 1.0)
+    robust = parse_args([])
+    assert (robust.randomize, robust.expert, robust.dart_sigma) == (["wide"], "mpc_privileged", 0.0)
+    assert (robust.expert_keep_out_margin, robust.expert_keep_out_flank_margin) == (0.3, 1.0)
+    assert parse_args(["--expert-keep-out-flank-margin", "0.6"]).expert_keep_out_flank_margin == 0.6  # a flag wins
+    line = (Path(__file__).parents[1] / "Makefile").read_text().split("\ndemo-nominal:", 1)[1].split("\n\n", 1)[0]
+    nominal = parse_args(shlex.split(line.split("lerobot_ilsrd.workflows.demo", 1)[1]))
+    assert {k: getattr(nominal, k) for k in RECIPES["nominal"]} == {
+        "expert": "mpc", "randomize": None, "dart_sigma": 0.0, "expert_keep_out_margin": None,
+        "expert_keep_out_flank_margin": None}
+    assert not set(run_settings(nominal)) & {"recipe", "randomize", "dart_sigma", "expert_keep_out_margin",
+                                              "expert_keep_out_flank_margin"} and run_settings(nominal)["expert"] == "mpc"
+    assert run_settings(robust)["expert_keep_out_flank_margin"] == 1.0

@@ -11,12 +11,14 @@
 6. report: ``<output-dir>/report.md`` (stage wall times, docking rate per DAgger round, test
    rates with both readings of "docked", the table in the paper's layout, the error figure).
 
-The robust recipe (`make demo-robust`: `--randomize wide --expert mpc_privileged --dart-sigma 0
---expert-keep-out-margin 0.3 --expert-keep-out-flank-margin 1.0`, chosen on validation seeds)
-records and labels on per-episode randomised plants, with the MPC planning on each episode's true
-plant 0.3 m beyond the keep-out sphere near the port's axis and 1.0 m beyond it on the chief's
-flank; DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
-benchmark) the nominal one. `--dart-sigma` adds DART noise to the expert's executed actions.
+`--recipe` (`RECIPES`) sets the expert and the plants; its flags, given, override it.
+``robust`` (the default since 2026-12-21, chosen on validation seeds) records and labels on
+per-episode randomised plants (`wide`), with the MPC planning on each episode's true plant 0.3 m
+beyond the keep-out sphere near the port's axis and 1.0 m beyond it on the chief's flank, no
+DART; DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
+benchmark) the nominal one. ``nominal`` (`make demo-nominal`, the demo's recipe until then) is
+the paper's setting: the MPC on the nominal plant with its own 0.1 m margin.
+`--dart-sigma` adds DART noise to the expert's executed actions.
 
 Seeds (see `dataset_tools.seeds`): recording, coverage, DAgger rollouts, validation (DAgger's
 per-round score) and test (the reported numbers) ranges are disjoint. Every stage's output is
@@ -51,6 +53,13 @@ from .dagger import final_checkpoint
 REPO_ID = "local/spacecraft_docking_demo"
 STAGES_FILE = "stages.json"
 STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval", "benchmark")
+# The expert and plants of each recipe (None: the recorder's own default).
+RECIPES = {
+    "robust": {"expert": "mpc_privileged", "randomize": ["wide"], "dart_sigma": 0.0,
+               "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0},
+    "nominal": {"expert": "mpc", "randomize": None, "dart_sigma": 0.0,
+                "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None},
+}
 
 
 def stream(cmd: list, log: Path) -> int:
@@ -154,21 +163,26 @@ def write_report(out: Path, args, stages: Stages) -> str:
     return text
 
 
+UNSET = object()  # a recipe's flag not given on the command line
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
-    p.add_argument("--expert", choices=EXPERTS, default="mpc", help="the labeller, recording and DAgger (ilsrd-record)")
-    p.add_argument("--randomize", nargs="+", default=None, metavar="PRESET|KEY=LO:HI",
+    p.add_argument("--recipe", choices=RECIPES, default="robust",
+                   help="the expert and plants (the five flags below, each overriding it when given)")
+    p.add_argument("--expert", choices=EXPERTS, default=UNSET, help="the labeller, recording and DAgger (ilsrd-record)")
+    p.add_argument("--randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
                    help="record and roll out DAgger on per-episode plants drawn from these ranges (ilsrd-record)")
-    p.add_argument("--dart-sigma", type=float, default=0.0, metavar="FRACTION",
+    p.add_argument("--dart-sigma", type=float, default=UNSET, metavar="FRACTION",
                    help="DART noise on the expert's executed actions, recording and DAgger (ilsrd-record)")
-    p.add_argument("--expert-keep-out-margin", type=float, default=None, metavar="M",
+    p.add_argument("--expert-keep-out-margin", type=float, default=UNSET, metavar="M",
                    help="the MPC expert's clearance beyond the chief's keep-out sphere, recording and DAgger "
-                        "(ilsrd-record; default: the MPC's 0.1 m)")
-    p.add_argument("--expert-keep-out-flank-margin", type=float, default=None, metavar="M",
+                        "(ilsrd-record; None in the recipe: the MPC's 0.1 m)")
+    p.add_argument("--expert-keep-out-flank-margin", type=float, default=UNSET, metavar="M",
                    help="the MPC expert's clearance on the chief's flank, recording and DAgger "
-                        "(ilsrd-record; default: the keep-out margin)")
+                        "(ilsrd-record; None in the recipe: the keep-out margin)")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -193,6 +207,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--num-workers", type=int, default=0,
                    help="lerobot-train data-loading workers (0: in-process, both cores train; see column_cache)")
     args = p.parse_args(argv)
+    for name, value in RECIPES[args.recipe].items():
+        if getattr(args, name) is UNSET:
+            setattr(args, name, value)
     for name in ("episode_steps", "coverage_steps", "ilsrd_steps", "bc_steps", "dagger_rounds", "dagger_rollouts",
                  "label_every",
                  "segment_steps", "dagger_train_steps", "validation_episodes", "test_episodes", "workers"):
@@ -217,17 +234,21 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def run_settings(args: argparse.Namespace) -> dict:
+    """The settings a run is resumed by: the recipe's values, not its name; those at the nominal
+    recipe's values left out, as runs from before these flags (and recipes) wrote them."""
+    settings = {k: v for k, v in vars(args).items() if k not in ("output_dir", "recipe")}
+    for name, value in RECIPES["nominal"].items():
+        if name != "expert" and settings[name] == value:
+            del settings[name]
+    return settings
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     out = args.output_dir
     out.mkdir(parents=True, exist_ok=True)
-    settings = {k: v for k, v in vars(args).items() if k != "output_dir"}
-    for name, default in (("randomize", None), ("dart_sigma", 0.0), ("expert_keep_out_margin", None),
-                          ("expert_keep_out_flank_margin", None)):
-        # absent at their defaults: older runs resume
-        if settings[name] == default:
-            del settings[name]
-    stages = Stages(out, settings)
+    stages = Stages(out, run_settings(args))
     dataset = out / "dataset"
     steps = args.episode_steps
     robust = [*(["--randomize", *args.randomize] if args.randomize else []), "--dart-sigma", args.dart_sigma]
