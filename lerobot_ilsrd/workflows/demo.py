@@ -60,6 +60,7 @@ RECIPES = {
     "nominal": {"expert": "mpc", "randomize": None, "dart_sigma": 0.0,
                 "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None},
 }
+UNSET = object()  # a recipe's flag not given on the command line
 
 
 def stream(cmd: list, log: Path) -> int:
@@ -163,9 +164,6 @@ def write_report(out: Path, args, stages: Stages) -> str:
     return text
 
 
-UNSET = object()  # a recipe's flag not given on the command line
-
-
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
@@ -252,9 +250,9 @@ def main(argv=None) -> None:
     dataset = out / "dataset"
     steps = args.episode_steps
     robust = [*(["--randomize", *args.randomize] if args.randomize else []), "--dart-sigma", args.dart_sigma]
-    margin = [*([] if args.expert_keep_out_margin is None else ["--expert-keep-out-margin", args.expert_keep_out_margin]),
-              *([] if args.expert_keep_out_flank_margin is None
-                else ["--expert-keep-out-flank-margin", args.expert_keep_out_flank_margin])]
+    margin = [a for flag, value in (("--expert-keep-out-margin", args.expert_keep_out_margin),
+                                    ("--expert-keep-out-flank-margin", args.expert_keep_out_flank_margin))
+              if value is not None for a in (flag, value)]
 
     stages.run("record", command(
         "ilsrd-record", "--repo-id", REPO_ID, "--root", dataset, "--num-episodes", args.episodes,
