@@ -207,14 +207,21 @@ def train_run(name: str, variant: Variant, seed: int, args, run_dir: Path, stage
               run_dir / "train.log")
     if not args.dagger_rounds:
         return trained
-    r = args.recipe
-    stage(command("ilsrd-dagger", "--dataset-root", dataset, "--repo-id", args.repo_id, "--policy-path", trained,
-                  "--output-dir", run_dir / "dagger", "--rounds", args.dagger_rounds, "--rollouts", r["rollouts"],
-                  "--rollout-steps", args.episode_steps, "--label-every", r["label_every"], "--segment-steps",
-                  r["segment_steps"], "--train-steps", r["train_steps"], "--batch-size", r["batch_size"],
-                  "--eval-episodes", 0, "--decay-lr", r["decay_lr"], "--workers", args.workers, "--num-workers",
-                  args.num_workers, "--device", args.device), f"DAgger for {name}, seed {seed}", run_dir / "dagger.log")
+    stage(dagger_command(dataset, trained, run_dir / "dagger", args), f"DAgger for {name}, seed {seed}",
+          run_dir / "dagger.log")
     return run_checkpoint(run_dir, args)
+
+
+def dagger_command(dataset: Path, trained: Path, out: Path, args) -> list[str]:
+    """The `ilsrd-dagger` command of a training run: the recipe's rounds from `trained` on its dataset copy."""
+    r = args.recipe
+    return command("ilsrd-dagger", "--dataset-root", dataset, "--repo-id", args.repo_id, "--policy-path", trained,
+                   "--output-dir", out, "--rounds", args.dagger_rounds, "--rollouts", r["rollouts"],
+                   "--rollout-steps", args.episode_steps, "--label-every", r["label_every"], "--segment-steps",
+                   r["segment_steps"], "--train-steps", r["train_steps"], "--batch-size", r["batch_size"],
+                   "--eval-episodes", 0, "--decay-lr", r["decay_lr"], "--workers", args.workers, "--num-workers",
+                   args.num_workers, "--device", args.device,
+                   *(["--near-port", *r["near_port"]] if "near_port" in r else []))
 
 
 # The fields of the command's arguments a training run reads (`train_run`), sent with its Ray task.
@@ -398,6 +405,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--dagger-rollouts", type=int, default=20)
     p.add_argument("--label-every", type=int, default=50)
     p.add_argument("--segment-steps", type=int, default=50)
+    p.add_argument("--dagger-near-port", type=float, nargs=2, default=None, metavar=("RADIUS", "STEPS"),
+                   help="DAgger also labels every STEPS-th state of an approach's last RADIUS m (ilsrd-dagger --near-port)")
     p.add_argument("--dagger-train-steps", type=int, default=1500)
     p.add_argument("--dagger-decay-lr", type=float, default=1e-5)
     p.add_argument("--batch-size", type=int, default=64, help="DAgger fine-tunes' batch size")
@@ -471,6 +480,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     args.recipe = {"rounds": args.dagger_rounds, "rollouts": args.dagger_rollouts, "label_every": args.label_every,
                    "segment_steps": args.segment_steps, "train_steps": args.dagger_train_steps,
                    "batch_size": args.batch_size, "decay_lr": args.dagger_decay_lr}
+    if args.dagger_near_port is not None:  # (absent otherwise: the settings of runs from before the flag)
+        radius, every = args.dagger_near_port
+        if not (np.isfinite(radius) and radius > 0 and every >= 1 and every == int(every)):
+            p.error(f"--dagger-near-port needs RADIUS > 0 (m) and an integer STEPS >= 1, got {radius} {every}")
+        args.recipe["near_port"] = [radius, int(every)]
     return args
 
 

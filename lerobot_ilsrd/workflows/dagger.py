@@ -2,9 +2,10 @@
 
 Each round: roll the current policy out in `SpacecraftDocking-v0`; from every
 ``--label-every``-th visited state let the expert continue for ``--segment-steps`` steps and
-append those segments (the expert's own labels) to the dataset with the recorder; fine-tune the
-policy on the grown dataset with `lerobot-train --policy.path=...`; measure the docking rate on
-held-out seeds. The expert is an MPC, so it can be asked anywhere the learner goes.
+append those segments (the expert's own labels) to the dataset with the recorder (with
+``--near-port RADIUS STEPS``, also every STEPS-th state of an approach's last RADIUS metres before
+it docks); fine-tune the policy on the grown dataset with `lerobot-train --policy.path=...`;
+measure the docking rate on held-out seeds. The expert is an MPC, so it can be asked anywhere the learner goes.
 
 Resumable round by round: ``<output-dir>/dagger.json`` holds the settings and every finished
 round (its starting and resulting checkpoints' digests, written atomically after each step), so
@@ -55,7 +56,7 @@ ROUND_SEED_STRIDE = 1000  # round r rolls the policy out from seeds seed + 1000Â
 # backend; the dataset is judged by `dataset_location`).
 RESUME_FLAGS = ("repo_id", "policy_path", "rollouts", "rollout_steps", "label_every", "segment_steps",
                 "train_steps", "batch_size", "eval_episodes", "eval_seed", "eval_steps", "seed", "device", "decay_lr",
-                "expert", "randomize", "dart_sigma")
+                "expert", "randomize", "dart_sigma", "near_port")
 
 
 def final_checkpoint(output_dir: Path) -> Path:
@@ -97,10 +98,26 @@ def history_steps(checkpoint: Path) -> int:
     return int(json.loads((checkpoint / "config.json").read_text()).get("history_steps", 0))
 
 
-def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int, every: int, lead_in: int = 0) -> list[Visit]:
-    """The states every `every` steps along policy rollouts from `seeds`, all stepped together as
-    lerobot-eval's vector envs (terminal states of crashes and divergences dropped), each with the
-    `lead_in` steps before it."""
+def labelled_steps(traj, port: np.ndarray, every: int, near_port: tuple[float, int] | None = None) -> list[int]:
+    """The steps of a rollout `traj` whose states the expert labels: every `every`-th, and with
+    `near_port` (radius m, steps) every `steps`-th while the deputy is within the radius of the
+    port and not yet docked, where a learner arriving too fast has seconds left to brake; the
+    terminal state of a crash or divergence is left out."""
+    steps = set(range(0, len(traj.states), every))
+    if near_port is not None:
+        radius, near_every = near_port
+        arrived = len(traj.states) if traj.docked_step is None else traj.docked_step
+        near = np.linalg.norm(traj.states[:arrived, :3] - port, axis=1) < radius
+        steps.update(t for t in np.flatnonzero(near).tolist() if t % near_every == 0)
+    if traj.status in ("crashed", "diverged"):
+        steps.discard(len(traj.states) - 1)
+    return sorted(steps)
+
+
+def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int, every: int, lead_in: int = 0,
+                   near_port: tuple[float, int] | None = None) -> list[Visit]:
+    """The states `labelled_steps` picks along policy rollouts from `seeds`, all stepped together as
+    lerobot-eval's vector envs, each with the `lead_in` steps before it."""
     from ..envs.rollout import rollout_batch
     from ..controllers.policy import PolicyController
 
@@ -108,11 +125,10 @@ def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int, eve
     trajs = rollout_batch(envs, PolicyController(checkpoint), [{"seed": s} for s in seeds], max_steps=steps)
     out = []
     for seed, traj, env in zip(seeds, trajs, envs):
-        last = len(traj.states) - 1 if traj.status in ("crashed", "diverged") else None
         out.extend(Visit(seed, t, traj.states[t], env.unwrapped.plant,
                          tuple((tuple(traj.observations[i].tolist()), float(traj.rewards[i]))
                                for i in range(max(0, t - lead_in), t)))
-                   for t in range(0, len(traj.states), every) if t != last)
+                   for t in labelled_steps(traj, env.unwrapped.target_position, every, near_port))
     return out
 
 
@@ -124,9 +140,11 @@ def segment_jobs(visits: list[Visit], round_: int, policy_digest: str, args, lab
     the round, the rollout seed and the step."""
     from ..dataset_tools.record import EpisodeJob
 
+    near_port = getattr(args, "near_port", None)
     shape = settings_digest({"rollout_steps": args.rollout_steps, "label_every": args.label_every,
                              "segment_steps": args.segment_steps, **({"labelling": labelling} if labelling else {}),
-                             **({"lead_in": lead_in} if lead_in else {})})[:6]
+                             **({"lead_in": lead_in} if lead_in else {}),
+                             **({"near_port": near_port} if near_port else {})})[:6]
     return [EpisodeJob(f"dagger-r{round_:02d}-p{policy_digest[:8]}-{shape}-s{v.seed}-t{v.step:05d}",
                        seed=int(np.random.SeedSequence([v.seed, v.step]).generate_state(1)[0]),
                        initial_state=tuple(v.state.tolist()), steps=args.segment_steps, plant=v.plant,
@@ -178,8 +196,8 @@ def train_round(r: int, checkpoint: Path, digest: str, settings, args, labelling
 
     seeds = [args.seed + ROUND_SEED_STRIDE * r + i for i in range(args.rollouts)]
     k = history_steps(checkpoint)
-    jobs = segment_jobs(visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every, k),
-                        r, digest, args, labelling, k)
+    jobs = segment_jobs(visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every, k,
+                                       args.near_port), r, digest, args, labelling, k)
     new = len({j.key for j in jobs} - rec.completed_keys(args.dataset_root))
     n = rec.run_jobs(args.repo_id, args.dataset_root, jobs, settings, args.workers,
                      max(1, len(jobs) // (2 * args.workers)), args.backend, args.ray_address)
@@ -282,6 +300,9 @@ def main(argv=None) -> None:
     p.add_argument("--rollout-steps", type=int, default=EPISODE_STEPS)
     p.add_argument("--label-every", type=int, default=20)
     p.add_argument("--segment-steps", type=int, default=100)
+    p.add_argument("--near-port", type=float, nargs=2, default=None, metavar=("RADIUS", "STEPS"),
+                   help="also label every STEPS-th state while the rollout is within RADIUS m of the docking port "
+                        "and not yet docked (the last metres, where a learner arriving too fast must brake)")
     p.add_argument("--train-steps", type=int, default=4000)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--eval-episodes", type=int, default=0, help="held-out episodes scored after each round")
@@ -324,6 +345,13 @@ def main(argv=None) -> None:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.decay_lr is not None and not (math.isfinite(args.decay_lr) and args.decay_lr >= 0):
         p.error(f"--decay-lr must be finite and >= 0, got {args.decay_lr}")
+    if args.near_port is not None:
+        radius, every = args.near_port
+        if not (math.isfinite(radius) and radius > 0):
+            p.error(f"--near-port RADIUS must be finite and > 0 (m), got {radius}")
+        if not (every >= 1 and every == int(every)):
+            p.error(f"--near-port STEPS must be an integer >= 1, got {every}")
+        args.near_port = [radius, int(every)]
     if args.rollouts > ROUND_SEED_STRIDE:
         p.error(f"--rollouts must be <= {ROUND_SEED_STRIDE} (round r rolls out seeds seed+{ROUND_SEED_STRIDE}Â·r+i), "
                 f"got {args.rollouts}")
