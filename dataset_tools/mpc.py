@@ -125,6 +125,13 @@ class MPCConfig:
        approach_cone_deg keeps keep_out_margin, and the margin goes linearly with the angle in
        between (a wide berth round the chief, the close one only in the approach corridor).
     approach_cone_deg: half-angle (deg) of that approach corridor (default 30).
+    approach_brake: if given (N/kg), a braking gate: each planned node's closing speed towards the
+       chief's centre stays ≤ approach_speed + √(2·approach_brake·(‖r‖ − its keep-out radius)),
+       the speed from which braking at approach_brake stops at the berth, so the plan keeps
+       thrust in reserve on the way in (None: no gate, the expert brakes as late as its cost
+       lets it). A node is allowed what braking at half thrust reaches from the current speed
+       if that is higher, so the rows are always feasible.
+    approach_speed: the gate's speed at the berth (m/s, default 0.05).
     slack_weight: L1 and quadratic penalty on the keep-out slack (m, m²).
     """
 
@@ -150,6 +157,8 @@ class MPCConfig:
     keep_out_margin: float = 0.1
     keep_out_flank_margin: float | None = None
     approach_cone_deg: float = 30.0
+    approach_brake: float | None = None
+    approach_speed: float = 0.05
     slack_weight: float = 1e6
 
 
@@ -326,16 +335,25 @@ class _TranslationQP:
             j = int(block[k])
             Rbar[3 * j:3 * j + 3, 3 * j:3 * j + 3] += h[k] * R
         nU = 3 * Nc
-        # Rows: N keep-out rows aₖᵀrₖ + σ ≥ ρ, then 3N speed rows |vₖ| ≤ bₖ (per axis).
-        self.qp = _QP("translation_qp", cfg.trans_solver, nU + 1, 4 * N, cfg.trans_solver_options)
+        # Rows: N keep-out rows aₖᵀrₖ + σ ≥ ρ, then 3N speed rows |vₖ| ≤ bₖ (per axis), then with
+        # the braking gate N rows aₖᵀvₖ ≥ −gₖ (closing speed at most the gate's).
+        if cfg.approach_brake is not None and not (math.isfinite(cfg.approach_brake) and cfg.approach_brake > 0):
+            raise ValueError(f"approach_brake must be finite and > 0 (N/kg), got {cfg.approach_brake!r}")
+        if not (math.isfinite(cfg.approach_speed) and cfg.approach_speed >= 0):
+            raise ValueError(f"approach_speed must be finite and >= 0 (m/s), got {cfg.approach_speed!r}")
+        self.gate = cfg.approach_brake is not None
+        self.qp = _QP("translation_qp", cfg.trans_solver, nU + 1, (5 if self.gate else 4) * N, cfg.trans_solver_options)
         self.H_state, self.Rbar = np.einsum("kaj,kjb->ab", GW, Gam), Rbar  # over the realised thrusts U
         self.qp.H[nU, nU] = 2.0 * cfg.slack_weight
         self.G = 2.0 * np.einsum("kaj,kjb->ab", GW, Phi)  # gradient over U: G x0 + g0
         self.g0 = 2.0 * np.einsum("kaj,kj->a", GW, d - xref)
         self.qp.g[nU] = cfg.slack_weight
         self.speed_rows = Gam[:, 3:6, :].reshape(3 * N, nU).T
+        self.Gvel = np.ascontiguousarray(Gam[:, 3:6, :])  # (N, 3, 3N_c) velocity sensitivities
         self.qp.At[nU, :N] = 1.0
         self.qp.uba[:N] = np.inf
+        self.qp.uba[4 * N:] = np.inf
+        self.approach = (cfg.approach_brake, cfg.approach_speed)
         self.qp.lbz[:] = np.append(np.tile(low, Nc), 0.0)
         self.qp.ubz[:] = np.append(np.tile(high, Nc), np.inf)
         # Speed bound per node and axis: the cap, or what braking at half thrust reaches from
@@ -371,7 +389,7 @@ class _TranslationQP:
         state = self.H_state if M is None else self._to_commands(self._to_commands(self.H_state).T)
         H[:nU, :nU] = 2.0 * (state + self.Rbar)
         H[:] = 0.5 * (H + H.T)
-        self.qp.At[:nU, self.N:] = self._to_commands(self.speed_rows)
+        self.qp.At[:nU, self.N:4 * self.N] = self._to_commands(self.speed_rows)
         # braking at half the command box realises at least the smallest singular value of M of it
         self.brake = self.half_brake if M is None else self.half_brake * np.linalg.svd(M, compute_uv=False).min()
 
@@ -409,11 +427,18 @@ class _TranslationQP:
         a = np.where(norms > 1e-6, ref / np.maximum(norms, 1e-12), fallback)
         qp.g[:nU] = self._to_commands(self.G @ x0 + self.g0)
         qp.At[:nU, :N] = self._to_commands(np.einsum("ki,kia->ak", a, self.Gpos))
-        qp.lba[:N] = self.keep_out_radii(a) - np.einsum("ki,ki->k", a, free[:, :3])
+        radii = self.keep_out_radii(a)
+        qp.lba[:N] = radii - np.einsum("ki,ki->k", a, free[:, :3])
         bound = np.maximum(self.vmax, np.abs(x0[3:6])[None, :] - self.brake).reshape(-1)
         vfree = free[:, 3:6].reshape(-1)
-        qp.lba[N:] = -bound - vfree
-        qp.uba[N:] = bound - vfree
+        qp.lba[N:4 * N] = -bound - vfree
+        qp.uba[N:4 * N] = bound - vfree
+        if self.gate:
+            brake, speed = self.approach
+            gate = speed + np.sqrt(2.0 * brake * np.maximum(norms[:, 0] - radii, 0.0))
+            gate = np.maximum(gate, -np.einsum("ki,i->k", a, x0[3:6]) - self.brake.min(axis=1))
+            qp.At[:nU, 4 * N:] = self._to_commands(np.einsum("ki,kia->ak", a, self.Gvel))
+            qp.lba[4 * N:] = -gate - np.einsum("ki,ki->k", a, free[:, 3:6])
         U = _finite(qp.solve()[:nU], "translation plan")
         self.nodes = free[:, :3] + self.Gpos @ self.realised(U)
         self.plan.controls, self.plan.age = U.reshape(-1, 3).copy(), 0.0

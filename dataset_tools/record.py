@@ -119,6 +119,9 @@ class RecordingSettings:
     # Its clearance (m) on the chief's flank, away from the approach corridor round the port
     # (None: the same as at the port; `MPCConfig.keep_out_flank_margin`).
     expert_keep_out_flank_margin: float | None = None
+    # Its braking gate (N/kg; None: none): its planned closing speed towards the chief stays at what
+    # braking this hard stops at the berth (`MPCConfig.approach_brake`), thrust kept in reserve.
+    expert_approach_brake: float | None = None
 
     def __post_init__(self):
         if self.dart_sigma and any(self.action_noise_std):
@@ -132,25 +135,31 @@ class RecordingSettings:
         flank = self.expert_keep_out_flank_margin
         if flank is not None and not (math.isfinite(flank) and 0 <= flank <= MAX_FLANK_MARGIN):
             raise ValueError(f"expert_keep_out_flank_margin must be in [0, {MAX_FLANK_MARGIN}] m, got {flank!r}")
+        brake = self.expert_approach_brake
+        if brake is not None and not (math.isfinite(brake) and 0 < brake <= min(TASK.max_thrust)):
+            raise ValueError(f"expert_approach_brake must be in (0, {min(TASK.max_thrust):g}] N/kg (the thrust "
+                             f"bound), got {brake!r}")
         given = self.expert_options()
         if given and not self.expert.startswith("mpc"):
             raise ValueError(f"expert_{next(iter(given))} is an MPC expert's setting, the expert is {self.expert!r}")
 
     def expert_options(self) -> dict:
-        """The options given for the expert (`MPCConfig` fields: keep_out_margin, keep_out_flank_margin)."""
-        given = {"keep_out_margin": self.expert_keep_out_margin, "keep_out_flank_margin": self.expert_keep_out_flank_margin}
+        """The options given for the expert (`MPCConfig` fields: keep_out_margin, keep_out_flank_margin,
+        approach_brake)."""
+        given = {"keep_out_margin": self.expert_keep_out_margin, "keep_out_flank_margin": self.expert_keep_out_flank_margin,
+                 "approach_brake": self.expert_approach_brake}
         return {k: v for k, v in given.items() if v is not None}
 
     @property
     def digest(self) -> str:
         """What keys the parts recorded with these settings (`provenance.settings_digest`); a zero
-        `target_coverage` or `dart_sigma`, an empty `randomize` and no expert margins are
+        `target_coverage` or `dart_sigma`, an empty `randomize` and no expert options are
         left out, so parts recorded before those fields keep their key."""
         fields = asdict(self)
         for name in ("target_coverage", "randomize", "dart_sigma"):
             if not fields[name]:
                 del fields[name]
-        for name in ("expert_keep_out_margin", "expert_keep_out_flank_margin"):
+        for name in ("expert_keep_out_margin", "expert_keep_out_flank_margin", "expert_approach_brake"):
             if fields[name] is None:
                 del fields[name]
         return settings_digest(fields)
@@ -815,6 +824,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--expert-keep-out-flank-margin", type=float, default=None, metavar="M",
                    help="the MPC expert's margin on the chief's flank, more than 60° from the port's direction (it "
                         "goes linearly from --expert-keep-out-margin at 30°); default: the same as at the port")
+    p.add_argument("--expert-approach-brake", type=float, default=None, metavar="A",
+                   help="the MPC expert's braking gate: its planned closing speed towards the chief stays at what "
+                        "braking at A N/kg stops at its berth (plus 5 cm/s), thrust in reserve; default: no gate")
     p.add_argument("--obs-noise-std", type=float, default=0.0, help="sensor noise std on every state component")
     p.add_argument("--action-noise-std", type=float, nargs=2, default=(0.0, 0.0), metavar=("THRUST", "TORQUE"),
                    help="Gaussian noise on the EXECUTED action (N/kg, N·m); the clean expert action is recorded")
@@ -894,10 +906,12 @@ def parse_args(argv=None) -> argparse.Namespace:
             coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed,
             target_coverage=args.target_coverage, randomize=randomize, dart_sigma=args.dart_sigma,
             expert_keep_out_margin=args.expert_keep_out_margin,
-            expert_keep_out_flank_margin=args.expert_keep_out_flank_margin)
+            expert_keep_out_flank_margin=args.expert_keep_out_flank_margin,
+            expert_approach_brake=args.expert_approach_brake)
     except ValueError as e:
-        flag = "--expert-keep-out-flank-margin" if "expert_keep_out_flank_margin" in str(e) else "--expert-keep-out-margin"
-        p.error(f"{flag}: {e}")
+        field_ = next((f for f in ("expert_keep_out_flank_margin", "expert_approach_brake") if f in str(e)),
+                      "expert_keep_out_margin")
+        p.error(f"--{field_.replace('_', '-')}: {e}")
     try:
         env = args.settings.make_env().unwrapped
     except ValueError as e:

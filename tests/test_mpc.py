@@ -218,6 +218,32 @@ def test_the_flank_margin_widens_with_the_angle_from_the_port(env):
         MPCExpert.from_env(env, approach_cone_deg=90)
 
 
+def test_the_braking_gate_holds_the_closing_speed_to_what_braking_at_its_level_stops(env):
+    """With `approach_brake` A, the closing speed towards the chief stays within
+    approach_speed + √(2A(‖r‖ − ρ)) (ρ: keep-out radius + margin) once the plan has braked down to
+    it, where without the gate the expert flies faster; it still docks. From 20 m out, coming
+    straight in at 1.2 m/s (faster than the gate allows from there)."""
+    brake, rho = 0.03, env.unwrapped.keep_out_radius + 0.1
+    start = _state(20.0 * TARGET / np.linalg.norm(TARGET), -1.2 * TARGET / np.linalg.norm(TARGET), [1, 0, 0, 0], [0, 0, 0])
+    closing = {}
+    for gate in (None, brake):
+        tr = rollout(env, MPCExpert.from_env(env, approach_brake=gate), options={"initial_state": start}, max_steps=1500)
+        assert tr.status == "docked", (gate, tr.status)
+        r = np.linalg.norm(tr.states[:, :3], axis=1)
+        closing[gate] = (-np.einsum("ki,ki->k", tr.states[:, :3], tr.states[:, 3:6]) / r, r)
+    c, r = closing[brake]
+    limit = 0.05 + np.sqrt(2 * brake * np.maximum(r - rho, 0.0))
+    braked = np.argmax(c <= limit)  # the start is over the gate: it may brake down to it first
+    assert 0 < braked < 300 and np.all(c[braked:] <= limit[braked:] + 0.01), (c - limit)[braked:].max()
+    free_c, free_r = closing[None]
+    assert np.any(free_c > 0.05 + np.sqrt(2 * brake * np.maximum(free_r - rho, 0.0)) + 0.1)  # the gate binds
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="approach_brake must be finite and > 0"):
+            MPCExpert.from_env(env, approach_brake=bad)
+    with pytest.raises(ValueError, match="approach_speed must be finite and >= 0"):
+        MPCExpert.from_env(env, approach_brake=brake, approach_speed=-0.1)
+
+
 def test_first_label_after_reset_is_a_converged_solve(env):
     """A cold expert (DAgger segments start from `reset()`) iterates its first attitude solve:
     from a tumbling start its first torque matches a 200-iteration solve, where a single

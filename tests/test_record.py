@@ -134,6 +134,9 @@ def test_killed_recorder_resumes_from_its_parts(tmp_path):
     (["--expert-keep-out-flank-margin", "inf"], "expert_keep_out_flank_margin must be in [0, 2.0] m, got inf"),
     (["--expert", "pd", "--expert-keep-out-flank-margin", "0.6"],
      "expert_keep_out_flank_margin is an MPC expert's setting, the expert is 'pd'"),
+    (["--expert-approach-brake", "0"], "--expert-approach-brake: expert_approach_brake must be in (0, 0.2] N/kg"),
+    (["--expert-approach-brake", "nan"], "expert_approach_brake must be in (0, 0.2] N/kg (the thrust bound), got nan"),
+    (["--expert", "pd", "--expert-approach-brake", "0.03"], "expert_approach_brake is an MPC expert's setting"),
 ])
 def test_bad_arguments_are_clear_errors(argv, match, capsys, tmp_path):
     (tmp_path / "file").write_text("")
@@ -213,14 +216,15 @@ def test_an_expert_option_goes_through_the_controller_registry():
     env = rec.RecordingSettings().make_env()
     for name in ("mpc", "mpc_privileged"):
         config = rec.make_expert(name, env, **rec.RecordingSettings(
-            expert=name, expert_keep_out_margin=0.3, expert_keep_out_flank_margin=0.6).expert_options()).config
-        assert (config.keep_out_margin, config.keep_out_flank_margin) == (0.3, 0.6)
+            expert=name, expert_keep_out_margin=0.3, expert_keep_out_flank_margin=0.6,
+            expert_approach_brake=0.03).expert_options()).config
+        assert (config.keep_out_margin, config.keep_out_flank_margin, config.approach_brake) == (0.3, 0.6, 0.03)
         config = rec.make_expert(name, env).config
-        assert (config.keep_out_margin, config.keep_out_flank_margin) == (0.1, None)  # MPCConfig's defaults
+        assert (config.keep_out_margin, config.keep_out_flank_margin, config.approach_brake) == (0.1, None, None)
     with pytest.raises(ValueError, match=r"controller 'pd' takes no option keep_out_margin \(its options: none\)"):
         rec.make_expert("pd", env, keep_out_margin=0.3)
     with pytest.raises(ValueError, match=r"controller 'mpc' takes no option horizon_s "
-                                         r"\(its options: keep_out_margin, keep_out_flank_margin\)"):
+                                         r"\(its options: keep_out_margin, keep_out_flank_margin, approach_brake\)"):
         make_controller("mpc", env, horizon_s=5)
 
 
@@ -250,5 +254,10 @@ def test_the_expert_keeps_its_keep_out_margin_round_the_chief(tmp_path):
     assert "expert_keep_out" not in rec.RecordingSettings().digest  # older parts keep their keys
     root = tmp_path / "ds"
     rec.main(["--repo-id", REPO, "--root", str(root), "--num-episodes", "0", "--coverage-episodes", "1",
-              "--coverage-steps", "5", "--expert-keep-out-margin", "0.3", "--expert-keep-out-flank-margin", "0.6"])
-    assert (rec.load_settings(root).expert_keep_out_margin, rec.load_settings(root).expert_keep_out_flank_margin) == (0.3, 0.6)
+              "--coverage-steps", "5", "--expert-keep-out-margin", "0.3", "--expert-keep-out-flank-margin", "0.6",
+              "--expert-approach-brake", "0.03"])
+    recorded = rec.load_settings(root)
+    assert (recorded.expert_keep_out_margin, recorded.expert_keep_out_flank_margin, recorded.expert_approach_brake) \
+        == (0.3, 0.6, 0.03)
+    assert recorded.digest != rec.RecordingSettings(expert="mpc", expert_keep_out_margin=0.3,
+                                                    expert_keep_out_flank_margin=0.6).digest

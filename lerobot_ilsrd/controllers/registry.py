@@ -161,7 +161,8 @@ def _rl(env, checkpoint):
     return load_controller(checkpoint)
 
 
-MPC_OPTIONS = ("keep_out_margin", "keep_out_flank_margin")  # m beyond the keep-out sphere the plan keeps (`MPCConfig`)
+# The MPC's berth beyond the keep-out sphere (m) and its braking gate (N/kg) (`MPCConfig`).
+MPC_OPTIONS = ("keep_out_margin", "keep_out_flank_margin", "approach_brake")
 CONTROLLERS: dict[str, ControllerSpec] = {
     "mpc": ControllerSpec(_mpc, "MPC", options=MPC_OPTIONS),
     "mpc_privileged": ControllerSpec(_mpc_privileged, "MPC (true plant)", options=MPC_OPTIONS),
