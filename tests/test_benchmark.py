@@ -248,7 +248,8 @@ def test_ablation_summary_is_mean_and_spread_over_seeds():
 
 def test_collision_sites_against_closed_forms_and_a_real_benchmark_folder(tmp_path, capsys):
     """The site of a collision: a straight run in from the far side hits at the angle the
-    geometry gives and never neared the port; an overshoot after the port is "at the port";
+    geometry gives, at the speed it flew, and never neared the port; an overshoot after the port
+    is "at the port";
     the ram controller's crashes in a real benchmark folder are all counted."""
     from lerobot_ilsrd.benchmark import collisions
     from lerobot_ilsrd.envs.task import TASK
@@ -256,12 +257,14 @@ def test_collision_sites_against_closed_forms_and_a_real_benchmark_folder(tmp_pa
     port = np.asarray(TASK.target_position)
     line = np.zeros((50, 13))
     line[:, 1] = np.linspace(-3.0, -0.99, 50)  # along −y, into the chief's far side
+    line[:, 4] = 0.2  # m/s towards the chief
     site = collisions.collision_site(line)
-    assert not site["at_port"]
+    assert not site["at_port"] and site["closing_speed"] == pytest.approx(0.2)
     assert site["angle_deg"] == pytest.approx(np.degrees(np.arccos(-port[1] / np.linalg.norm(port))))
     overshoot = np.zeros((3, 13))
     overshoot[:, :3] = [port * 1.5, port * 1.05, port / np.linalg.norm(port) * 0.99]
-    assert collisions.collision_site(overshoot) == {"at_port": True, "angle_deg": pytest.approx(0.0, abs=1e-5)}
+    assert collisions.collision_site(overshoot) == {"at_port": True, "angle_deg": pytest.approx(0.0, abs=1e-5),
+                                                    "closing_speed": 0.0}
 
     bench.main(["--controllers", "ram", "--protocols", "heldout", "--episodes", "2", "--episode-steps", "600",
                 "--output-dir", str(tmp_path / "ram")])

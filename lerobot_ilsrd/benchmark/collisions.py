@@ -5,7 +5,8 @@
 into those *at the port* (the deputy had come within `NEAR_PORT` of the docking port, then
 overshot into the chief) and those *on the way in* (it never got that close: its path cut through
 the keep-out sphere), the angle between the collision point and the port's direction from the
-chief's centre (0°: under the port; 180°: the far side), and the starts that collide in more
+chief's centre (0°: under the port; 180°: the far side), the speed it was closing on the chief
+at `CLOSING_RANGE` from its centre (how late it braked), and the starts that collide in more
 than one folder.
 """
 
@@ -22,21 +23,27 @@ from .paired import evaluation_group
 from .run import load_done
 
 NEAR_PORT = 0.3  # m from the docking port
+CLOSING_RANGE = 5.0  # m from the chief's centre
 
 
 def collision_site(states: np.ndarray, port=TASK.target_position) -> dict:
     """A crashed episode's states (T+1, 13): whether it came within `NEAR_PORT` of the port first,
-    and the collision point's angle (deg) from the port's direction."""
+    the collision point's angle (deg) from the port's direction, and the closing speed (m/s,
+    −v·r/‖r‖) at its first state within `CLOSING_RANGE` of the chief's centre."""
     r, port = states[:, :3], np.asarray(port, dtype=float)
     hit = r[-1]
     cos = hit @ port / (np.linalg.norm(hit) * np.linalg.norm(port))
+    distance = np.linalg.norm(r, axis=1)
+    t = int(np.argmax(distance < CLOSING_RANGE))
     return {"at_port": bool(np.linalg.norm(r - port, axis=1).min() < NEAR_PORT),
-            "angle_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))}
+            "angle_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))),
+            "closing_speed": float(-(r[t] @ states[t, 3:6]) / distance[t])}
 
 
 def collisions(folders: list[Path]) -> dict[tuple[str, str], dict]:
     """{(seed role, env settings as JSON): {episodes, collisions, at_port, on_the_way_in,
-    angle_deg (quartiles), repeated_starts (seeds that collide in more than one folder)}}."""
+    angle_deg (quartiles), closing_speed (m/s at `CLOSING_RANGE`: median and max), repeated_starts
+    (seeds that collide in more than one folder)}}."""
     groups: dict[tuple[str, str], dict] = {}
     for folder in folders:
         for row in load_done(folder).values():
@@ -47,11 +54,12 @@ def collisions(folders: list[Path]) -> dict[tuple[str, str], dict]:
                 g["seeds"][row["seed"]] += 1
     out = {}
     for key, g in groups.items():
-        angles = [s["angle_deg"] for s in g["sites"]]
+        angles, closing = [s["angle_deg"] for s in g["sites"]], [s["closing_speed"] for s in g["sites"]]
         near = sum(s["at_port"] for s in g["sites"])
         out[key] = {"episodes": g["episodes"], "collisions": len(g["sites"]), "at_port": near,
                     "on_the_way_in": len(g["sites"]) - near,
                     "angle_deg": np.percentile(angles, [0, 25, 50, 75, 100]).round(0).tolist() if angles else [],
+                    "closing_speed": [round(float(np.median(closing)), 2), round(max(closing), 2)] if closing else [],
                     "repeated_starts": sorted(s for s, n in g["seeds"].items() if n > 1)}
     return out
 
@@ -64,11 +72,13 @@ def main(argv=None) -> None:
         if not (folder / "episodes.jsonl").is_file():
             p.error(f"{folder} holds no episodes.jsonl")
     print("| seeds | env settings | episodes | collisions | at the port | on the way in | "
-          "angle from the port axis, min/25/50/75/max % (deg) | starts colliding in > 1 folder |")
-    print("|---|---|---|---|---|---|---|---|")
+          f"angle from the port axis, min/25/50/75/max % (deg) | closing speed at {CLOSING_RANGE:g} m, median/max (m/s) | "
+          "starts colliding in > 1 folder |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for (role, setting), c in sorted(collisions(args.folders).items()):
         print(f"| {role} | `{setting}` | {c['episodes']} | {c['collisions']} | {c['at_port']} | {c['on_the_way_in']} | "
-              f"{', '.join(f'{a:.0f}' for a in c['angle_deg']) or '—'} | {len(c['repeated_starts'])} |")
+              f"{', '.join(f'{a:.0f}' for a in c['angle_deg']) or '—'} | "
+              f"{', '.join(f'{v:.2f}' for v in c['closing_speed']) or '—'} | {len(c['repeated_starts'])} |")
 
 
 if __name__ == "__main__":
