@@ -249,7 +249,7 @@ def test_ablation_summary_is_mean_and_spread_over_seeds():
 def test_collision_sites_against_closed_forms_and_a_real_benchmark_folder(tmp_path, capsys):
     """The site of a collision: a straight run in from the far side hits at the angle the
     geometry gives, at the speed it flew, and never neared the port; an overshoot after the port
-    is "at the port";
+    is "at the port"; the peak braking counts only what is commanded inside 5 m while closing;
     the ram controller's crashes in a real benchmark folder are all counted."""
     from lerobot_ilsrd.benchmark import collisions
     from lerobot_ilsrd.envs.task import TASK
@@ -265,6 +265,17 @@ def test_collision_sites_against_closed_forms_and_a_real_benchmark_folder(tmp_pa
     overshoot[:, :3] = [port * 1.5, port * 1.05, port / np.linalg.norm(port) * 0.99]
     assert collisions.collision_site(overshoot) == {"at_port": True, "angle_deg": pytest.approx(0.0, abs=1e-5),
                                                     "closing_speed": 0.0}
+    # Braking along r̂ = −y (away from the chief) at 0.05 N/kg, once 0.08, while closing; a larger
+    # push outside 5 m and one while receding (the last state, moving out) do not count.
+    actions = np.zeros((49, 6))
+    actions[:, 1] = -0.05
+    actions[30, 1] = -0.08
+    far = np.concatenate([[[0.0, -8.0] + [0.0] * 11], line])  # one state 8 m out, first
+    far[0, 4] = 0.2
+    assert collisions.peak_braking(far, np.concatenate([[[0, -0.15, 0, 0, 0, 0]], actions])) == pytest.approx(0.08)
+    receding = line[::-1].copy()
+    receding[:, 4] = -0.2  # moving out along −y
+    assert collisions.peak_braking(receding, actions) is None
 
     bench.main(["--controllers", "ram", "--protocols", "heldout", "--episodes", "2", "--episode-steps", "600",
                 "--output-dir", str(tmp_path / "ram")])
@@ -273,6 +284,7 @@ def test_collision_sites_against_closed_forms_and_a_real_benchmark_folder(tmp_pa
     c = collisions.collisions([tmp_path / "ram", tmp_path / "ram"])[("test", "{}")]
     assert c["episodes"] == 4 and c["collisions"] == 4 and c["at_port"] + c["on_the_way_in"] == 4
     assert c["repeated_starts"] == [300_000, 300_001]  # the same folder twice: every start repeats
+    assert len(c["peak_braking"]["collisions"]) == 2 and c["peak_braking"]["others"] == []
     capsys.readouterr()
     collisions.main([str(tmp_path / "ram")])
     assert "| test | `{}` | 2 | 2 |" in capsys.readouterr().out

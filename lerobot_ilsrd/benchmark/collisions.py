@@ -6,8 +6,9 @@ into those *at the port* (the deputy had come within `NEAR_PORT` of the docking 
 overshot into the chief) and those *on the way in* (it never got that close: its path cut through
 the keep-out sphere), the angle between the collision point and the port's direction from the
 chief's centre (0°: under the port; 180°: the far side), the speed it was closing on the chief
-at `CLOSING_RANGE` from its centre (how late it braked), and the starts that collide in more
-than one folder.
+at `CLOSING_RANGE` from its centre (how late it braked), the hardest braking commanded inside
+that range in the colliding episodes and in the others (how much of its authority it used), and
+the starts that collide in more than one folder.
 """
 
 from __future__ import annotations
@@ -40,17 +41,38 @@ def collision_site(states: np.ndarray, port=TASK.target_position) -> dict:
             "closing_speed": float(-(r[t] @ states[t, 3:6]) / distance[t])}
 
 
+def peak_braking(states: np.ndarray, actions: np.ndarray) -> float | None:
+    """The largest commanded thrust along r̂, away from the chief (N/kg, the LVLH actions (T, 6)),
+    over the steps within `CLOSING_RANGE` of its centre while closing on it; None if there are none."""
+    r, v = states[:-1, :3], states[:-1, 3:6]
+    distance = np.linalg.norm(r, axis=1)
+    closing = (distance < CLOSING_RANGE) & ((r * v).sum(axis=1) < 0)
+    if not closing.any():
+        return None
+    return float(((actions[:, :3] * r).sum(axis=1) / distance)[closing].max())
+
+
+def _median_max(values: list[float]) -> list[float]:
+    return [round(float(np.median(values)), 3), round(max(values), 3)] if values else []
+
+
 def collisions(folders: list[Path]) -> dict[tuple[str, str], dict]:
     """{(seed role, env settings as JSON): {episodes, collisions, at_port, on_the_way_in,
-    angle_deg (quartiles), closing_speed (m/s at `CLOSING_RANGE`: median and max), repeated_starts
-    (seeds that collide in more than one folder)}}."""
+    angle_deg (quartiles), closing_speed (m/s at `CLOSING_RANGE`: median and max), peak_braking
+    ({"collisions", "others"}: `peak_braking`'s median and max, N/kg), repeated_starts (seeds
+    that collide in more than one folder)}}."""
     groups: dict[tuple[str, str], dict] = {}
     for folder in folders:
         for row in load_done(folder).values():
-            g = groups.setdefault(evaluation_group(row), {"episodes": 0, "sites": [], "seeds": Counter()})
+            g = groups.setdefault(evaluation_group(row), {"episodes": 0, "sites": [], "seeds": Counter(),
+                                                          "braking": {"collisions": [], "others": []}})
             g["episodes"] += 1
-            if row["metrics"]["collided"]:
-                g["sites"].append(collision_site(np.load(folder / row["trajectory"])["states"]))
+            trajectory = np.load(folder / row["trajectory"])
+            collided = row["metrics"]["collided"]
+            if (braking := peak_braking(trajectory["states"], trajectory["actions"])) is not None:
+                g["braking"]["collisions" if collided else "others"].append(braking)
+            if collided:
+                g["sites"].append(collision_site(trajectory["states"]))
                 g["seeds"][row["seed"]] += 1
     out = {}
     for key, g in groups.items():
@@ -60,6 +82,7 @@ def collisions(folders: list[Path]) -> dict[tuple[str, str], dict]:
                     "on_the_way_in": len(g["sites"]) - near,
                     "angle_deg": np.percentile(angles, [0, 25, 50, 75, 100]).round(0).tolist() if angles else [],
                     "closing_speed": [round(float(np.median(closing)), 2), round(max(closing), 2)] if closing else [],
+                    "peak_braking": {k: _median_max(v) for k, v in g["braking"].items()},
                     "repeated_starts": sorted(s for s, n in g["seeds"].items() if n > 1)}
     return out
 
@@ -73,12 +96,15 @@ def main(argv=None) -> None:
             p.error(f"{folder} holds no episodes.jsonl")
     print("| seeds | env settings | episodes | collisions | at the port | on the way in | "
           f"angle from the port axis, min/25/50/75/max % (deg) | closing speed at {CLOSING_RANGE:g} m, median/max (m/s) | "
+          f"peak braking commanded within {CLOSING_RANGE:g} m, median/max (N/kg): collisions; the others | "
           "starts colliding in > 1 folder |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for (role, setting), c in sorted(collisions(args.folders).items()):
         print(f"| {role} | `{setting}` | {c['episodes']} | {c['collisions']} | {c['at_port']} | {c['on_the_way_in']} | "
               f"{', '.join(f'{a:.0f}' for a in c['angle_deg']) or '—'} | "
-              f"{', '.join(f'{v:.2f}' for v in c['closing_speed']) or '—'} | {len(c['repeated_starts'])} |")
+              f"{', '.join(f'{v:.2f}' for v in c['closing_speed']) or '—'} | "
+              + "; ".join(", ".join(f"{v:.3f}" for v in c["peak_braking"][k]) or "—" for k in ("collisions", "others"))
+              + f" | {len(c['repeated_starts'])} |")
 
 
 if __name__ == "__main__":
