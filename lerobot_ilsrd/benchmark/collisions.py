@@ -52,8 +52,8 @@ def peak_braking(states: np.ndarray, actions: np.ndarray) -> float | None:
     return float(((actions[:, :3] * r).sum(axis=1) / distance)[closing].max())
 
 
-def _median_max(values: list[float]) -> list[float]:
-    return [round(float(np.median(values)), 3), round(max(values), 3)] if values else []
+def _median_max(values: list[float], digits: int) -> list[float]:
+    return [round(float(np.median(values)), digits), round(max(values), digits)] if values else []
 
 
 def collisions(folders: list[Path]) -> dict[tuple[str, str], dict]:
@@ -68,11 +68,11 @@ def collisions(folders: list[Path]) -> dict[tuple[str, str], dict]:
                                                           "braking": {"collisions": [], "others": []}})
             g["episodes"] += 1
             trajectory = np.load(folder / row["trajectory"])
-            collided = row["metrics"]["collided"]
-            if (braking := peak_braking(trajectory["states"], trajectory["actions"])) is not None:
+            states, collided = trajectory["states"], row["metrics"]["collided"]  # each npz read decompresses
+            if (braking := peak_braking(states, trajectory["actions"])) is not None:
                 g["braking"]["collisions" if collided else "others"].append(braking)
             if collided:
-                g["sites"].append(collision_site(trajectory["states"]))
+                g["sites"].append(collision_site(states))
                 g["seeds"][row["seed"]] += 1
     out = {}
     for key, g in groups.items():
@@ -81,8 +81,8 @@ def collisions(folders: list[Path]) -> dict[tuple[str, str], dict]:
         out[key] = {"episodes": g["episodes"], "collisions": len(g["sites"]), "at_port": near,
                     "on_the_way_in": len(g["sites"]) - near,
                     "angle_deg": np.percentile(angles, [0, 25, 50, 75, 100]).round(0).tolist() if angles else [],
-                    "closing_speed": [round(float(np.median(closing)), 2), round(max(closing), 2)] if closing else [],
-                    "peak_braking": {k: _median_max(v) for k, v in g["braking"].items()},
+                    "closing_speed": _median_max(closing, 2),
+                    "peak_braking": {k: _median_max(v, 3) for k, v in g["braking"].items()},
                     "repeated_starts": sorted(s for s, n in g["seeds"].items() if n > 1)}
     return out
 
