@@ -76,12 +76,14 @@ def test_without_history_the_policy_is_the_one_before_history_and_old_checkpoint
     assert torch.equal(loaded.dense_chunk(s), policy.dense_chunk(s))
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"aux_state_loss_weight": 0.5}, {"history_actions": False}])
+@pytest.mark.parametrize("kwargs", [{}, {"aux_state_loss_weight": 0.5}, {"history_actions": False},
+                                    {"history_encoding": "authority"}])
 def test_training_and_closed_loop_give_the_network_the_same_history(tiny_dataset, kwargs):
     """The key oracle: the second episode's first frames as lerobot-train's batches (LeRobot's
     dataset at the policy's delta timestamps, preprocessed) and the same episode fed step by step
     to select_action, with the dataset's actions in place of the policy's: the network sees
-    equal history inputs, pads before the episode's first step included."""
+    equal history inputs, pads before the episode's first step included (with the authority
+    encoding: equal estimates, the prior's at the episode's first step)."""
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
@@ -114,6 +116,9 @@ def test_training_and_closed_loop_give_the_network_the_same_history(tiny_dataset
     assert len(closed_loop) == steps
     for t in range(steps):
         assert torch.equal(trained[t], closed_loop[t]), t
+        if cfg.history_encoding == "authority":
+            assert trained[t].shape == (1, 6) and (t == 0) == (not trained[t].any())
+            continue
         pad = trained[t][0, :, -1]
         assert torch.equal(pad, (torch.arange(K) < K - t).float())
         assert not trained[t][0, pad.bool(), :-1].any()
@@ -179,6 +184,23 @@ def test_lerobot_train_with_history_acts_in_closed_loop_and_export_refuses_it(hi
     assert not (tmp_path / "onnx").exists()
 
 
+def test_lerobot_train_with_an_authority_estimate_acts_in_closed_loop_and_dagger_gives_it_no_lead_in(
+        tiny_dataset, tmp_path):
+    from lerobot_ilsrd.workflows import dagger
+
+    out = tmp_path / "train"
+    run([BIN / "lerobot-train", "--policy.type=ilsrd", "--policy.history_steps=4", "--policy.history_encoding=authority",
+         f"--dataset.repo_id={REPO}", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
+         "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0", "--steps=2", "--batch_size=4",
+         "--save_freq=2", "--policy.chunk_size=6", "--policy.chunk_stride=2", f"--output_dir={out}"], tmp_path)
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    controller = PolicyController(checkpoint)
+    assert controller.policy.model.history_proj.in_features == 6
+    traj = rollout(gym.make("SpacecraftDocking-v0", max_episode_steps=12), controller, seed=3)
+    assert len(traj.actions) == 12 and np.isfinite(traj.actions).all()
+    assert dagger.lead_in_steps(checkpoint) == 0  # the expert's labels are not the actions flown
+
+
 def test_a_dagger_segment_begins_with_the_history_its_rollout_flew(history_checkpoint, tmp_path):
     """DAgger for a history policy: each segment's first k frames are the k observations its
     policy acted on before the visited state (the rollout rerun alone is the oracle), with the
@@ -192,7 +214,7 @@ def test_a_dagger_segment_begins_with_the_history_its_rollout_flew(history_check
     from lerobot_ilsrd.dataset_tools import record as rec
     from lerobot_ilsrd.workflows import dagger
 
-    k = dagger.history_steps(history_checkpoint)
+    k = dagger.lead_in_steps(history_checkpoint)
     assert k == 2
     settings = rec.RecordingSettings(expert="mpc", episode_steps=30)
     visits = dagger.visited_states(history_checkpoint, settings, [500_000], steps=12, every=5, lead_in=k)
@@ -228,3 +250,54 @@ def test_a_dagger_segment_begins_with_the_history_its_rollout_flew(history_check
         np.testing.assert_array_equal(own["observation.state"][:k].numpy(),
                                       np.float32([o for o, _ in v.lead_in]))
         assert np.allclose(metas[e]["initial_state"], v.state)
+
+
+def window_on(params, steps: int, seed: int = 0):
+    """`steps` + 1 noiseless states of plant `params` under random commands (thrust within its
+    limits, torque within a quarter of them, so the body rate and its gyroscopic term stay small)
+    from a slow start near the port, and the `steps` commands."""
+    from lerobot_ilsrd.envs import dynamics as dyn
+
+    rng = np.random.default_rng(seed)
+    plant = dyn.Plant(params, 0.1)
+    states = [np.r_[5.0, -3.0, 2.0, 0.05, -0.02, 0.01, 1.0, 0, 0, 0, 0.01, -0.02, 0.01]]
+    actions = rng.uniform(-1, 1, (steps, 6)) * np.r_[[0.2] * 3, [2.0] * 3]
+    for a in actions:
+        states.append(plant.step(states[-1], a))
+    return np.array(states), actions
+
+
+@pytest.mark.parametrize("mismatch, expected", [
+    ({}, [1.0] * 6),
+    ({"mass_factor": 1.25, "thrust_gain": (0.5, 0.8, 1.2), "inertia_factor": (2.0, 1.0, 0.5)},
+     [0.4, 0.64, 0.96, 0.5, 1.0, 2.0])])
+def test_the_authority_estimate_recovers_the_true_plants_gain_per_axis(mismatch, expected):
+    """The closed form: on a plant whose thrust gain g and mass factor m are known, with noiseless
+    readings, the least-squares estimate over the window is g / m on each velocity axis and 1 / f
+    (inertia factor) on each body rate, up to the prior's pull (~3e-4 here) and, on the rates, the
+    gyroscopic term the nominal model computes with the nominal inertia (~3e-3 here)."""
+    from lerobot_ilsrd.envs import dynamics as dyn
+
+    policy = ILSRDPolicy(config(history_steps=K * 40, history_encoding="authority"), dataset_stats=STATS)
+    nominal = policy.nominal_plant
+    states, actions = window_on(dyn.Mismatch(**mismatch).params(nominal), K * 40)
+    norm_state = lambda x: (torch.tensor(x, dtype=torch.float32) - policy.state_mean) / (policy.state_std + 1e-8)  # noqa: E731
+    past, now = norm_state(states[:-1]).unsqueeze(0), norm_state(states[-1:])
+    history = policy.history_input(past, policy._norm_action(torch.tensor(actions, dtype=torch.float32)).unsqueeze(0),
+                                   torch.zeros(1, K * 40, dtype=torch.bool), now)
+    gain = 1 + 0.5 * policy.authority_estimate(history, now)[0]
+    assert (np.abs(gain.numpy() - expected) <= np.r_[[1e-3] * 3, [1e-2] * 3]).all(), gain
+    # Pads and a window without commands carry no evidence: the prior, 1.
+    pads = policy.history_input(past, torch.zeros(1, K * 40, 6), torch.ones(1, K * 40, dtype=torch.bool), now)
+    assert not policy.authority_estimate(pads, now).any()
+
+
+def test_a_bad_history_encoding_is_refused_naming_the_field():
+    with pytest.raises(ConfigFieldError, match="history_encoding must be one of"):
+        config(history_steps=2, history_encoding="raw")
+    with pytest.raises(ConfigFieldError, match="history_encoding 'authority' .* history_steps=0"):
+        config(history_encoding="authority")
+    with pytest.raises(ConfigFieldError, match="history_encoding 'authority' .* history_actions=False"):
+        config(history_steps=2, history_encoding="authority", history_actions=False)
+    with pytest.raises(ConfigFieldError, match="authority_prior_std"):
+        config(history_steps=2, history_encoding="authority", authority_prior_std=0)

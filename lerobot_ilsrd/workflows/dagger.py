@@ -18,7 +18,8 @@ rollout seed and the step, so labelling resumes through the recorder and a new p
 segments. For a policy with history (`history_steps` k), each segment begins with the k steps the
 rollout flew before its state (the policy's observations, labelled by the expert in turn, not
 flown again), so the segment's frames see the history the policy saw in closed loop rather than
-the padded start of an episode.
+the padded start of an episode; not for an authority estimate (`history_encoding`), which needs
+the actions flown (`lead_in_steps`).
 
 The dataset's recording settings decide the rollouts' env and the labelling, except where
 ``--expert`` (e.g. ``mpc_privileged``, the MPC planning on the true plant), ``--randomize``
@@ -93,9 +94,12 @@ class Visit(NamedTuple):
     lead_in: tuple = ()
 
 
-def history_steps(checkpoint: Path) -> int:
-    """The past steps the checkpoint's policy conditions on (`ILSRDConfig.history_steps`; 0 for others)."""
-    return int(json.loads((checkpoint / "config.json").read_text()).get("history_steps", 0))
+def lead_in_steps(checkpoint: Path) -> int:
+    """The rollout steps a segment for the checkpoint's policy begins with: the past steps it
+    conditions on (`ILSRDConfig.history_steps`; 0 for other policies), except for an authority
+    estimate (`history_encoding`), which needs the actions flown, not the expert's labels."""
+    config = json.loads((checkpoint / "config.json").read_text())
+    return 0 if config.get("history_encoding") == "authority" else int(config.get("history_steps", 0))
 
 
 def labelled_steps(traj, port: np.ndarray, every: int, near_port: tuple[float, int] | None = None) -> list[int]:
@@ -195,7 +199,7 @@ def train_round(r: int, checkpoint: Path, digest: str, settings, args, labelling
     from ..dataset_tools import record as rec
 
     seeds = [args.seed + ROUND_SEED_STRIDE * r + i for i in range(args.rollouts)]
-    k = history_steps(checkpoint)
+    k = lead_in_steps(checkpoint)
     jobs = segment_jobs(visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every, k,
                                        args.near_port), r, digest, args, labelling, k)
     new = len({j.key for j in jobs} - rec.completed_keys(args.dataset_root))

@@ -19,6 +19,7 @@ from ..common import (ACTION_LOSSES, adamw_preset, decay_scheduler_preset, valid
 DECODER_TARGETS = ("anchored", "zero", "learnable")
 POSITIONAL_EMBEDDINGS = ("act", "paper")
 PREDICTIONS = ("action", "state")
+HISTORY_ENCODINGS = ("steps", "authority")
 ACTION_TRANSFORMS = ("none", "asinh")
 MAX_AGGREGATION_EXPONENT = 50.0
 
@@ -80,6 +81,14 @@ class ILSRDConfig(PreTrainedConfig):
         training and in closed loop alike), so the history holds states only: past expert actions
         predict the next one so well that a policy given them copies its own past actions in
         closed loop (the "copycat" failure of behaviour cloning from histories).
+        history_encoding: what of the window the network sees. "steps": every step as above;
+        "authority": only 6 numbers, `ILSRDPolicy.authority_estimate`, how strongly the plant
+        answered the commands over the window (per velocity and body-rate component, realised over
+        the nominal model's one-step response, shrunk towards 1 with prior std
+        authority_prior_std against the nominal sensor noise): it tells a weak or heavy plant from
+        the nominal one without handing the network its past commands. It needs the actions
+        executed in the window (history_actions, no DART), so `ilsrd-dagger` gives its segments no
+        lead-in (the lead-in's actions are the expert's labels, not what was flown).
     State embedding: multiscale_features adds saturating features of the error to the docking
         target at feature_scale_factors × the docking tolerances (see `StateEncoder`).
     Optimiser: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm);
@@ -92,6 +101,8 @@ class ILSRDConfig(PreTrainedConfig):
     n_obs_steps: int = 1
     history_steps: int = 0
     history_actions: bool = True
+    history_encoding: str = "steps"
+    authority_prior_std: float = 0.5
     chunk_size: int = 20
     chunk_stride: int = 5
     n_action_steps: int | None = None
@@ -172,9 +183,15 @@ class ILSRDConfig(PreTrainedConfig):
             checks.integer(name, getattr(self, name), minimum=1)
         checks.integer("n_encoder_layers", self.n_encoder_layers, minimum=0)
         checks.integer("history_steps", self.history_steps, minimum=0)
+        checks.choice("history_encoding", self.history_encoding, HISTORY_ENCODINGS)
+        checks.positive("authority_prior_std", self.authority_prior_std)
         for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "pre_norm", "use_vae",
                      "history_actions"):
             checks.boolean(name, getattr(self, name))
+        if self.history_encoding == "authority" and not (self.history_steps and self.history_actions is True):
+            raise ValueError(f"history_encoding 'authority' estimates from the past actions: it needs history_steps >= 1 "
+                             f"and history_actions true, got history_steps={self.history_steps}, "
+                             f"history_actions={self.history_actions}")
         if self.dim_model % self.n_heads:
             raise ValueError(f"dim_model ({self.dim_model}) must be divisible by n_heads ({self.n_heads})")
         if self.n_obs_steps != 1:

@@ -10,7 +10,8 @@ History (`history_steps` k > 0): M gets a third token η_h(h), a linear embeddin
 flattened history h (B, k, 20) of `ILSRDPolicy.history_input` (with "act" positions its own
 learned memory position); the CVAE encoder is unchanged. Training takes h from LeRobot's delta
 indices −k … −1, `select_action` rebuilds it from the observations it saw and the actions it
-output since `reset()`, padded alike before the episode's first step.
+output since `reset()`, padded alike before the episode's first step. With history_encoding
+"authority" η_h embeds `ILSRDPolicy.authority_estimate` of h instead (6 numbers).
 """
 
 from __future__ import annotations
@@ -33,9 +34,11 @@ from torch import Tensor, nn
 from .configuration_ilsrd import ILSRDConfig
 from ..common import require_dataset_stats
 from ...envs import dynamics as dyn
+from ...envs.task import SENSOR_NOISE_STD
 
 HISTORY = "history"  # predict_action_chunk's batch key of the history input (select_action adds it)
 HISTORY_FEATURES = dyn.STATE_DIM + dyn.ACTION_DIM + 1  # per past step: state − current state, action, pad flag
+RESPONSE = [3, 4, 5, 10, 11, 12]  # the state components a one-step command moves: velocity, body rate
 
 
 class StateEncoder(nn.Module):
@@ -88,7 +91,8 @@ class ILSRD(nn.Module):
             self.register_buffer("vae_pos", create_sinusoidal_pos_embedding(n + 1, d).unsqueeze(1))
         self.latent_proj = nn.Linear(config.latent_dim, d)  # φ_z
         k = config.history_steps
-        self.history_proj = nn.Linear(k * HISTORY_FEATURES, d) if k else None  # η_h
+        width = len(RESPONSE) if config.history_encoding == "authority" else k * HISTORY_FEATURES
+        self.history_proj = nn.Linear(width, d) if k else None  # η_h
         self.encoder = ACTEncoder(config)
         self.paper_positions = config.positional_embedding == "paper"
         if not self.paper_positions:
@@ -116,7 +120,7 @@ class ILSRD(nn.Module):
                 target_is_pad: Tensor | None = None, history: Tensor | None = None):
         """state (B, 13) normalised and state_phys the same in physical units; target
         (B, n, out_dim) and its pad mask (B, n) in training; history (B, k, 20) with
-        history_steps k > 0 (`ILSRDPolicy.history_input`).
+        history_steps k > 0 (`ILSRDPolicy.history_input`), or its authority estimate (B, 6).
 
         Returns the chunk (B, n, out_dim), the auxiliary state chunk (or None) and (μ, log σ²)
         (None when z = 0)."""
@@ -212,6 +216,11 @@ class ILSRDPolicy(PreTrainedPolicy):
         self.register_buffer("transform_gain", torch.asinh(self.action_limit / scale), persistent=False)
         self.register_buffer("inertia", torch.diag(torch.tensor(config.inertia, dtype=torch.float32)))
         self.mean_motion = dyn.mean_motion(config.orbit_radius)
+        inertia = torch.diag(torch.tensor(config.inertia, dtype=torch.float64))
+        self.nominal_plant = dyn.PlantParams.create(self.mean_motion, inertia.tolist())  # for authority_estimate
+        noise = torch.tensor(SENSOR_NOISE_STD, dtype=torch.float64)[RESPONSE]
+        # Least-squares prior weight: a one-step residual's noise variance (two readings) over the prior's.
+        self.register_buffer("authority_prior", 2 * noise ** 2 / config.authority_prior_std ** 2, persistent=False)
         self.ensembler = ACTTemporalEnsembler(config.kappa, config.horizon) if config.temporal_aggregation else None
         self.reset()
 
@@ -298,6 +307,35 @@ class ILSRDPolicy(PreTrainedPolicy):
         return torch.cat([torch.where(valid, states - state.unsqueeze(1), 0.0), torch.where(seen, actions, 0.0),
                           is_pad.unsqueeze(-1).to(states.dtype)], dim=-1)
 
+    def authority_estimate(self, history: Tensor, state: Tensor) -> Tensor:
+        """How strongly the plant answered the commands over the window of `history_input`
+        (B, k, 20) ending at the normalised state (B, 13), as (ĝ − 1) / authority_prior_std (B, 6),
+        clipped to ±4. Per velocity (LVLH) and body-rate component, ĝ fits r ≈ ĝ·b by least squares
+        over the window's consecutive steps, with a prior ĝ = 1: b is the nominal model's one-step
+        response to the commanded action (its RK4 step with the action less the one without), r
+        the observed next state less the step without. A true thrust gain g / mass factor m gives
+        ĝ = g/m on the velocity; inertia factor f gives 1/f on the body rate."""
+        valid = (history[..., -1] == 0).unsqueeze(-1).double()  # a pair is valid where its first step is
+        past = self._unnorm_state(history[..., :dyn.STATE_DIM] + state.unsqueeze(1)).double()
+        after = torch.cat([past[:, 1:], self._unnorm_state(state).double().unsqueeze(1)], dim=1)
+        action = self._unnorm_action(history[..., dyn.STATE_DIM:dyn.STATE_DIM + dyn.ACTION_DIM]).double()
+
+        def step(u: Tensor) -> Tensor:
+            out = dyn.rk4_step(tuple(past.unbind(-1)), tuple(u.unbind(-1)), self.nominal_plant, self.config.dt)
+            return torch.stack(out, dim=-1)[..., RESPONSE]
+
+        free = step(torch.zeros_like(action))
+        response, residual = step(action) - free, after[..., RESPONSE] - free
+        prior = self.authority_prior
+        gain = ((valid * response * residual).sum(1) + prior) / ((valid * response ** 2).sum(1) + prior)
+        return ((gain - 1) / self.config.authority_prior_std).clamp(-4.0, 4.0).to(state.dtype)
+
+    def _network_history(self, history: Tensor | None, state: Tensor) -> Tensor | None:
+        """What the network's history token embeds: the history input, or its authority estimate."""
+        if history is None or self.config.history_encoding == "steps":
+            return history
+        return self.authority_estimate(history, state)
+
     def _closed_loop_history(self, state: Tensor) -> Tensor:
         """`history_input` at the current normalised state (B, 13) from the (state, action) pairs
         of the last k select_action calls since reset(); missing steps are pads."""
@@ -314,7 +352,7 @@ class ILSRDPolicy(PreTrainedPolicy):
         """Dense chunk (B, horizon, D) of normalised actions (or states, for state targets) from
         the normalised state (B, 13) and, with history_steps > 0, the history input (B, k, 20),
         z = 0: the function `predict_action_chunk` evaluates and `ilsrd-export` exports."""
-        chunk = self.model(state, self._unnorm_state(state), history=history)[0]
+        chunk = self.model(state, self._unnorm_state(state), history=self._network_history(history, state))[0]
         if self.config.prediction == "state":
             return densify(chunk, self.config.chunk_stride, start=state)
         return densify(self._decode_action(chunk), self.config.chunk_stride)
@@ -418,7 +456,8 @@ class ILSRDPolicy(PreTrainedPolicy):
             target, target_pad = future, future_pad
         else:
             target, target_pad = self._encode_action(actions), action_pad
-        pred, aux, (mu, log_var) = self.model(state, self._unnorm_state(state), target, target_pad, history=history)
+        pred, aux, (mu, log_var) = self.model(state, self._unnorm_state(state), target, target_pad,
+                                              history=self._network_history(history, state))
 
         valid = (~target_pad).float()
         info = {}
