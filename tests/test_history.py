@@ -274,19 +274,24 @@ def window_on(params, steps: int, seed: int = 0):
 def test_the_authority_estimate_recovers_the_true_plants_gain_per_axis(mismatch, expected):
     """The closed form: on a plant whose thrust gain g and mass factor m are known, with noiseless
     readings, the least-squares estimate over the window is g / m on each velocity axis and 1 / f
-    (inertia factor) on each body rate, up to the prior's pull (~3e-4 here) and, on the rates, the
-    gyroscopic term the nominal model computes with the nominal inertia (~3e-3 here)."""
+    (inertia factor) on each body rate, with a weak prior, up to the gyroscopic term the nominal
+    model computes with the nominal inertia (~3e-3 on the rates here); the default prior pulls it
+    towards 1, never past it."""
     from lerobot_ilsrd.envs import dynamics as dyn
 
-    policy = ILSRDPolicy(config(history_steps=K * 40, history_encoding="authority"), dataset_stats=STATS)
+    policy = ILSRDPolicy(config(history_steps=K * 40, history_encoding="authority", authority_prior_std=10.0),
+                         dataset_stats=STATS)
     nominal = policy.nominal_plant
     states, actions = window_on(dyn.Mismatch(**mismatch).params(nominal), K * 40)
     norm_state = lambda x: (torch.tensor(x, dtype=torch.float32) - policy.state_mean) / (policy.state_std + 1e-8)  # noqa: E731
     past, now = norm_state(states[:-1]).unsqueeze(0), norm_state(states[-1:])
     history = policy.history_input(past, policy._norm_action(torch.tensor(actions, dtype=torch.float32)).unsqueeze(0),
                                    torch.zeros(1, K * 40, dtype=torch.bool), now)
-    gain = 1 + 0.5 * policy.authority_estimate(history, now)[0]
+    gain = 1 + policy.authority_estimate(history, now)[0]
     assert (np.abs(gain.numpy() - expected) <= np.r_[[1e-3] * 3, [1e-2] * 3]).all(), gain
+    default = ILSRDPolicy(config(history_steps=K * 40, history_encoding="authority"), dataset_stats=STATS)
+    shrunk = 1 + default.authority_estimate(history, now)[0]
+    assert ((shrunk - 1) * (gain - 1) >= 0).all() and ((shrunk - 1).abs() <= (gain - 1).abs() + 1e-6).all()
     # Pads and a window without commands carry no evidence: the prior, 1.
     pads = policy.history_input(past, torch.zeros(1, K * 40, 6), torch.ones(1, K * 40, dtype=torch.bool), now)
     assert not policy.authority_estimate(pads, now).any()

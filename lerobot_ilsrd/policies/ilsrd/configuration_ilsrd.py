@@ -85,7 +85,8 @@ class ILSRDConfig(PreTrainedConfig):
         "authority": only 6 numbers, `ILSRDPolicy.authority_estimate`, how strongly the plant
         answered the commands over the window (per velocity and body-rate component, realised over
         the nominal model's one-step response, shrunk towards 1 with prior std
-        authority_prior_std against the nominal sensor noise): it tells a weak or heavy plant from
+        authority_prior_std against the nominal sensor noise; 0.1, as commands that answer the
+        noise bias the windows of fine control): it tells a weak or heavy plant from
         the nominal one without handing the network its past commands. It needs the actions
         executed in the window (history_actions, no DART), so `ilsrd-dagger` gives its segments no
         lead-in (the lead-in's actions are the expert's labels, not what was flown).
@@ -102,7 +103,7 @@ class ILSRDConfig(PreTrainedConfig):
     history_steps: int = 0
     history_actions: bool = True
     history_encoding: str = "steps"
-    authority_prior_std: float = 0.5
+    authority_prior_std: float = 0.1
     chunk_size: int = 20
     chunk_stride: int = 5
     n_action_steps: int | None = None

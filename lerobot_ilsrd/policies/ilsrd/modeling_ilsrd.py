@@ -309,12 +309,15 @@ class ILSRDPolicy(PreTrainedPolicy):
 
     def authority_estimate(self, history: Tensor, state: Tensor) -> Tensor:
         """How strongly the plant answered the commands over the window of `history_input`
-        (B, k, 20) ending at the normalised state (B, 13), as (ĝ − 1) / authority_prior_std (B, 6),
-        clipped to ±4. Per velocity (LVLH) and body-rate component, ĝ fits r ≈ ĝ·b by least squares
-        over the window's consecutive steps, with a prior ĝ = 1: b is the nominal model's one-step
-        response to the commanded action (its RK4 step with the action less the one without), r
-        the observed next state less the step without. A true thrust gain g / mass factor m gives
-        ĝ = g/m on the velocity; inertia factor f gives 1/f on the body rate."""
+        (B, k, 20) ending at the normalised state (B, 13), as ĝ − 1 clipped to [−1, 2] (B, 6). Per
+        velocity (LVLH) and body-rate component, ĝ fits r ≈ ĝ·b by least squares over the window's
+        consecutive steps, with a prior ĝ = 1 (std authority_prior_std against the nominal sensor
+        noise): b is the nominal model's one-step response to the commanded action (its RK4 step
+        with the action less the one without), r the observed next state less the step without. A
+        true thrust gain g / mass factor m gives ĝ = g/m on the velocity; inertia factor f gives
+        1/f on the body rate. In closed loop a command that answers sensor noise correlates with
+        that noise in r, which biases ĝ where the commands are that small; the prior's weight
+        holds such windows near 1."""
         valid = (history[..., -1] == 0).unsqueeze(-1).double()  # a pair is valid where its first step is
         past = self._unnorm_state(history[..., :dyn.STATE_DIM] + state.unsqueeze(1)).double()
         after = torch.cat([past[:, 1:], self._unnorm_state(state).double().unsqueeze(1)], dim=1)
@@ -328,7 +331,7 @@ class ILSRDPolicy(PreTrainedPolicy):
         response, residual = step(action) - free, after[..., RESPONSE] - free
         prior = self.authority_prior
         gain = ((valid * response * residual).sum(1) + prior) / ((valid * response ** 2).sum(1) + prior)
-        return ((gain - 1) / self.config.authority_prior_std).clamp(-4.0, 4.0).to(state.dtype)
+        return (gain - 1).clamp(-1.0, 2.0).to(state.dtype)
 
     def _network_history(self, history: Tensor | None, state: Tensor) -> Tensor | None:
         """What the network's history token embeds: the history input, or its authority estimate."""
