@@ -77,7 +77,7 @@ def test_without_history_the_policy_is_the_one_before_history_and_old_checkpoint
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"aux_state_loss_weight": 0.5}, {"history_actions": False},
-                                    {"history_encoding": "authority"}])
+                                    {"history_encoding": "authority"}, {"history_encoding": "thrust_authority"}])
 def test_training_and_closed_loop_give_the_network_the_same_history(tiny_dataset, kwargs):
     """The key oracle: the second episode's first frames as lerobot-train's batches (LeRobot's
     dataset at the policy's delta timestamps, preprocessed) and the same episode fed step by step
@@ -116,8 +116,9 @@ def test_training_and_closed_loop_give_the_network_the_same_history(tiny_dataset
     assert len(closed_loop) == steps
     for t in range(steps):
         assert torch.equal(trained[t], closed_loop[t]), t
-        if cfg.history_encoding == "authority":
-            assert trained[t].shape == (1, 6) and (t == 0) == (not trained[t].any())
+        if cfg.history_encoding != "steps":
+            assert trained[t].shape == (1, 3 if "thrust" in cfg.history_encoding else 6)
+            assert (t == 0) == (not trained[t].any())
             continue
         pad = trained[t][0, :, -1]
         assert torch.equal(pad, (torch.arange(K) < K - t).float())
@@ -189,13 +190,13 @@ def test_lerobot_train_with_an_authority_estimate_acts_in_closed_loop_and_dagger
     from lerobot_ilsrd.workflows import dagger
 
     out = tmp_path / "train"
-    run([BIN / "lerobot-train", "--policy.type=ilsrd", "--policy.history_steps=4", "--policy.history_encoding=authority",
+    run([BIN / "lerobot-train", "--policy.type=ilsrd", "--policy.history_steps=4", "--policy.history_encoding=thrust_authority",
          f"--dataset.repo_id={REPO}", f"--dataset.root={tiny_dataset}", "--policy.device=cpu",
          "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0", "--steps=2", "--batch_size=4",
          "--save_freq=2", "--policy.chunk_size=6", "--policy.chunk_stride=2", f"--output_dir={out}"], tmp_path)
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
     controller = PolicyController(checkpoint)
-    assert controller.policy.model.history_proj.in_features == 6
+    assert controller.policy.model.history_proj.in_features == 3
     traj = rollout(gym.make("SpacecraftDocking-v0", max_episode_steps=12), controller, seed=3)
     assert len(traj.actions) == 12 and np.isfinite(traj.actions).all()
     assert dagger.lead_in_steps(checkpoint) == 0  # the expert's labels are not the actions flown
@@ -304,5 +305,7 @@ def test_a_bad_history_encoding_is_refused_naming_the_field():
         config(history_encoding="authority")
     with pytest.raises(ConfigFieldError, match="history_encoding 'authority' .* history_actions=False"):
         config(history_steps=2, history_encoding="authority", history_actions=False)
+    with pytest.raises(ConfigFieldError, match="history_encoding 'thrust_authority' .* history_steps=0"):
+        config(history_encoding="thrust_authority")
     with pytest.raises(ConfigFieldError, match="authority_prior_std"):
         config(history_steps=2, history_encoding="authority", authority_prior_std=0)

@@ -99,7 +99,7 @@ def lead_in_steps(checkpoint: Path) -> int:
     conditions on (`ILSRDConfig.history_steps`; 0 for other policies), except for an authority
     estimate (`history_encoding`), which needs the actions flown, not the expert's labels."""
     config = json.loads((checkpoint / "config.json").read_text())
-    return 0 if config.get("history_encoding") == "authority" else int(config.get("history_steps", 0))
+    return int(config.get("history_steps", 0)) if config.get("history_encoding", "steps") == "steps" else 0
 
 
 def labelled_steps(traj, port: np.ndarray, every: int, near_port: tuple[float, int] | None = None) -> list[int]:

@@ -19,7 +19,7 @@ from ..common import (ACTION_LOSSES, adamw_preset, decay_scheduler_preset, valid
 DECODER_TARGETS = ("anchored", "zero", "learnable")
 POSITIONAL_EMBEDDINGS = ("act", "paper")
 PREDICTIONS = ("action", "state")
-HISTORY_ENCODINGS = ("steps", "authority")
+HISTORY_ENCODINGS = ("steps", "authority", "thrust_authority")
 ACTION_TRANSFORMS = ("none", "asinh")
 MAX_AGGREGATION_EXPONENT = 50.0
 
@@ -90,6 +90,7 @@ class ILSRDConfig(PreTrainedConfig):
         the nominal one without handing the network its past commands. It needs the actions
         executed in the window (history_actions, no DART), so `ilsrd-dagger` gives its segments no
         lead-in (the lead-in's actions are the expert's labels, not what was flown).
+        "thrust_authority": its 3 velocity components alone.
     State embedding: multiscale_features adds saturating features of the error to the docking
         target at feature_scale_factors × the docking tolerances (see `StateEncoder`).
     Optimiser: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm);
@@ -189,8 +190,8 @@ class ILSRDConfig(PreTrainedConfig):
         for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "pre_norm", "use_vae",
                      "history_actions"):
             checks.boolean(name, getattr(self, name))
-        if self.history_encoding == "authority" and not (self.history_steps and self.history_actions is True):
-            raise ValueError(f"history_encoding 'authority' estimates from the past actions: it needs history_steps >= 1 "
+        if self.history_encoding != "steps" and not (self.history_steps and self.history_actions is True):
+            raise ValueError(f"history_encoding {self.history_encoding!r} estimates from the past actions: it needs history_steps >= 1 "
                              f"and history_actions true, got history_steps={self.history_steps}, "
                              f"history_actions={self.history_actions}")
         if self.dim_model % self.n_heads:

@@ -11,7 +11,8 @@ flattened history h (B, k, 20) of `ILSRDPolicy.history_input` (with "act" positi
 learned memory position); the CVAE encoder is unchanged. Training takes h from LeRobot's delta
 indices −k … −1, `select_action` rebuilds it from the observations it saw and the actions it
 output since `reset()`, padded alike before the episode's first step. With history_encoding
-"authority" η_h embeds `ILSRDPolicy.authority_estimate` of h instead (6 numbers).
+"authority" η_h embeds `ILSRDPolicy.authority_estimate` of h instead (6 numbers; "thrust_authority":
+its 3 velocity components).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from ...envs.task import SENSOR_NOISE_STD
 HISTORY = "history"  # predict_action_chunk's batch key of the history input (select_action adds it)
 HISTORY_FEATURES = dyn.STATE_DIM + dyn.ACTION_DIM + 1  # per past step: state − current state, action, pad flag
 RESPONSE = [3, 4, 5, 10, 11, 12]  # the state components a one-step command moves: velocity, body rate
+ESTIMATED = {"authority": slice(0, 6), "thrust_authority": slice(0, 3)}  # authority_estimate's components by encoding
 
 
 class StateEncoder(nn.Module):
@@ -91,7 +93,8 @@ class ILSRD(nn.Module):
             self.register_buffer("vae_pos", create_sinusoidal_pos_embedding(n + 1, d).unsqueeze(1))
         self.latent_proj = nn.Linear(config.latent_dim, d)  # φ_z
         k = config.history_steps
-        width = len(RESPONSE) if config.history_encoding == "authority" else k * HISTORY_FEATURES
+        encoding = config.history_encoding
+        width = len(RESPONSE[ESTIMATED[encoding]]) if encoding in ESTIMATED else k * HISTORY_FEATURES
         self.history_proj = nn.Linear(width, d) if k else None  # η_h
         self.encoder = ACTEncoder(config)
         self.paper_positions = config.positional_embedding == "paper"
@@ -120,7 +123,7 @@ class ILSRD(nn.Module):
                 target_is_pad: Tensor | None = None, history: Tensor | None = None):
         """state (B, 13) normalised and state_phys the same in physical units; target
         (B, n, out_dim) and its pad mask (B, n) in training; history (B, k, 20) with
-        history_steps k > 0 (`ILSRDPolicy.history_input`), or its authority estimate (B, 6).
+        history_steps k > 0 (`ILSRDPolicy.history_input`), or its authority estimate (B, 6 or 3).
 
         Returns the chunk (B, n, out_dim), the auxiliary state chunk (or None) and (μ, log σ²)
         (None when z = 0)."""
@@ -334,10 +337,10 @@ class ILSRDPolicy(PreTrainedPolicy):
         return (gain - 1).clamp(-1.0, 2.0).to(state.dtype)
 
     def _network_history(self, history: Tensor | None, state: Tensor) -> Tensor | None:
-        """What the network's history token embeds: the history input, or its authority estimate."""
+        """What the network's history token embeds: the history input, or (components of) its authority estimate."""
         if history is None or self.config.history_encoding == "steps":
             return history
-        return self.authority_estimate(history, state)
+        return self.authority_estimate(history, state)[:, ESTIMATED[self.config.history_encoding]]
 
     def _closed_loop_history(self, state: Tensor) -> Tensor:
         """`history_input` at the current normalised state (B, 13) from the (state, action) pairs
