@@ -309,3 +309,27 @@ def test_a_bad_history_encoding_is_refused_naming_the_field():
         config(history_encoding="thrust_authority")
     with pytest.raises(ConfigFieldError, match="authority_prior_std"):
         config(history_steps=2, history_encoding="authority", authority_prior_std=0)
+
+
+def test_the_authority_check_finds_each_recorded_plant(tmp_path, capsys):
+    """`python -m lerobot_ilsrd.benchmark.authority` on a real recording: plants of known gain and
+    mass, noiseless readings, the PD expert's first steps: the estimate over the first window
+    follows g/m per axis, pulled towards 1 by the prior where an axis saw little thrust, never past
+    it; a bad window is refused."""
+    from lerobot_ilsrd.benchmark import authority
+    from lerobot_ilsrd.dataset_tools import record as rec
+
+    root = tmp_path / "ds"
+    rec.main(["--root", str(root), "--repo-id", REPO, "--num-episodes", "4", "--episode-steps", "60", "--expert", "pd",
+              "--randomize", "thrust_gain=0.5:1.3", "mass_factor=0.8:1.5"])
+    found, truth = authority.estimates(root, 40, "start")
+    assert found.shape == truth.shape == (4, 6) and truth[:, :3].std() > 0.1
+    pull, away = found[:, :3] - 1, truth[:, :3] - 1
+    assert (pull * away > 0).all() and (np.abs(pull) <= np.abs(away) + 0.02).all()
+    velocity = authority.summary(found, truth)[0]
+    assert velocity["correlation"] > 0.9 and velocity["median_error"] < 0.03
+    authority.main([str(root), "--window", "40"])
+    assert f"velocity: 4 episodes, correlation {velocity['correlation']:.3f}" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        authority.main([str(root), "--window", "0"])
+    assert "--window must be >= 1, got 0" in capsys.readouterr().err
