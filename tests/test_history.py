@@ -149,12 +149,15 @@ def test_select_action_conditions_on_its_own_clipped_outputs_until_reset():
     assert not history[:, :, 19].any()
 
 
-@pytest.mark.parametrize("prediction", ["action", "state"])
-def test_the_trace_of_a_history_policy_is_its_dense_chunk(prediction):
-    policy = ILSRDPolicy(config(history_steps=2, prediction=prediction), dataset_stats=STATS).eval()
+@pytest.mark.parametrize("prediction, encoding", [("action", "steps"), ("state", "steps"), ("action", "thrust_authority")])
+def test_the_trace_of_a_history_policy_is_its_dense_chunk(prediction, encoding):
+    policy = ILSRDPolicy(config(history_steps=2, prediction=prediction, history_encoding=encoding),
+                         dataset_stats=STATS).eval()
     with pytest.raises(ValueError, match="history_steps must be 0, got 2"):
         CompactNetwork(policy)
-    batch = {"observation.state": torch.randn(5, 13), "history": torch.randn(5, 2, 20)}
+    history = torch.randn(5, 2, 20)
+    history[..., -1] = 0  # no pads: the authority estimate has steps to fit
+    batch = {"observation.state": torch.randn(5, 13), "history": history}
     reference = policy.predict_action_chunk(batch)
     policy.trace_inference()
     torch.testing.assert_close(policy.predict_action_chunk(batch), reference, rtol=1e-5, atol=1e-6)
