@@ -167,7 +167,7 @@ def test_dagger_labels_through_the_chosen_backend(monkeypatch, tmp_path):
         raise KeyboardInterrupt  # enough: the round stops before fine-tuning
 
     monkeypatch.setattr(dagger, "visited_states", lambda *args: [dagger.Visit(500_000, 0, np.zeros(13), None)])
-    monkeypatch.setattr(dagger, "history_steps", lambda checkpoint: 0)
+    monkeypatch.setattr(dagger, "lead_in_steps", lambda checkpoint: 0)
     monkeypatch.setattr(rec, "run_jobs", run_jobs)
     args = argparse.Namespace(seed=500_000, rollouts=1, rollout_steps=40, label_every=20, segment_steps=10,
                               near_port=None, repo_id=REPO, dataset_root=tmp_path, workers=2, backend="ray",
