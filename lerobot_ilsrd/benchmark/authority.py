@@ -17,16 +17,18 @@ from pathlib import Path
 import numpy as np
 
 from ..dataset_tools import record as rec
-from ..envs.task import TASK
+from ..envs.task import GYM_ID, TASK
 
 NEAR_RANGE = 5.0  # m from the docking port
 GROUPS = (("velocity", slice(0, 3)), ("body rate", slice(3, 6)))
 
 
-def true_authority(plant: dict) -> np.ndarray:
-    """What the estimate should find on an episode's plant (its metadata's `plant`): (6,)."""
+def true_authority(env, plant: dict) -> np.ndarray:
+    """What the estimate should find on an episode's plant (its metadata's `plant`), from the
+    plant's dynamics as `env` (the unwrapped `SpacecraftDocking-v0`) builds them: (6,)."""
+    true, nominal = env.plant_params(plant), env.nominal_params
     along = np.cos(np.radians(plant["thrust_misalignment_deg"]))
-    return np.r_[np.asarray(plant["thrust_gain"]) * along / plant["mass_factor"], 1 / np.asarray(plant["inertia_factor"])]
+    return np.r_[np.asarray(true.thrust_gain) * along, np.diag(nominal.inertia) / np.diag(true.inertia)]
 
 
 def window_end(states: np.ndarray, window: int, at: str) -> int | None:
@@ -42,6 +44,7 @@ def window_end(states: np.ndarray, window: int, at: str) -> int | None:
 
 def estimates(root: Path, window: int, at: str) -> tuple[np.ndarray, np.ndarray]:
     """(estimated ĝ, true) per usable episode of the dataset at `root`, each (N, 6)."""
+    import gymnasium as gym
     import torch
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -53,6 +56,7 @@ def estimates(root: Path, window: int, at: str) -> tuple[np.ndarray, np.ndarray]
                          input_features={"observation.state": PolicyFeature(FeatureType.STATE, (13,))},
                          output_features={"action": PolicyFeature(FeatureType.ACTION, (6,))})
     policy = ILSRDPolicy(config)  # no stats: normalised values are the physical ones
+    env = gym.make(GYM_ID).unwrapped
     columns = ("episode_index", "observation.state", "action")
     frames = LeRobotDataset("local/authority", root=root).hf_dataset.with_format("numpy", columns=list(columns))[:]
     episode, states, actions = (frames[c] for c in columns)
@@ -70,7 +74,7 @@ def estimates(root: Path, window: int, at: str) -> tuple[np.ndarray, np.ndarray]
                                        torch.tensor(a[None, end - window:end], dtype=torch.float32),
                                        torch.zeros(1, window, dtype=torch.bool), now)
         found.append(1 + policy.authority_estimate(history, now)[0].numpy())
-        truth.append(true_authority(meta["plant"]))
+        truth.append(true_authority(env, meta["plant"]))
     return np.array(found).reshape(-1, 6), np.array(truth).reshape(-1, 6)
 
 
