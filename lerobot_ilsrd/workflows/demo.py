@@ -15,7 +15,8 @@
 ``robust`` (the default since 2026-12-21, chosen on validation seeds) records and labels on
 per-episode randomised plants (`wide`), with the MPC planning on each episode's true plant 0.3 m
 beyond the keep-out sphere near the port's axis and 1.0 m beyond it on the chief's flank, no
-DART; DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
+DART, and trains `ilsrd` with κ = −0.5 (the newest chunks weigh most; since 2026-12-22);
+DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
 benchmark) the nominal one. ``nominal`` (`make demo-nominal`, the demo's recipe until then) is
 the paper's setting: the MPC on the nominal plant with its own 0.1 m margin.
 `--dart-sigma` adds DART noise to the expert's executed actions.
@@ -53,12 +54,12 @@ from .dagger import final_checkpoint
 REPO_ID = "local/spacecraft_docking_demo"
 STAGES_FILE = "stages.json"
 STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval", "benchmark")
-# The expert and plants of each recipe (None: the recorder's own default).
+# The expert, plants and κ of each recipe (None: the recorder's, or the preset's, own default).
 RECIPES = {
     "robust": {"expert": "mpc_privileged", "randomize": ["wide"], "dart_sigma": 0.0,
-               "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0},
+               "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0, "aggregation_coeff": -0.5},
     "nominal": {"expert": "mpc", "randomize": None, "dart_sigma": 0.0,
-                "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None},
+                "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None, "aggregation_coeff": None},
 }
 UNSET = object()  # a recipe's flag not given on the command line
 
@@ -115,10 +116,11 @@ class Stages:
         return dict(self.state["done"])
 
 
-def train_command(preset: str, steps: int, dataset: Path, out: Path, args) -> list:
+def train_command(preset: str, steps: int, dataset: Path, out: Path, args, policy: dict | None = None) -> list:
     return lerobot_train(REPO_ID, dataset, out, config_path=preset_path(preset), options={
         "steps": steps, "save_freq": steps, "seed": args.seed, "num_workers": args.num_workers,
-        "job_name": f"demo_{preset}", **({"batch_size": args.batch_size} if args.batch_size else {})})
+        "job_name": f"demo_{preset}", **({"batch_size": args.batch_size} if args.batch_size else {}),
+        **{f"policy.{k}": v for k, v in (policy or {}).items()}})
 
 
 def write_report(out: Path, args, stages: Stages) -> str:
@@ -169,7 +171,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
     p.add_argument("--recipe", choices=RECIPES, default="robust",
-                   help="the expert and plants (the five flags below, each overriding it when given)")
+                   help="the expert, plants and κ (the six flags below, each overriding it when given)")
     p.add_argument("--expert", choices=EXPERTS, default=UNSET, help="the labeller, recording and DAgger (ilsrd-record)")
     p.add_argument("--randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
                    help="record and roll out DAgger on per-episode plants drawn from these ranges (ilsrd-record)")
@@ -181,6 +183,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--expert-keep-out-flank-margin", type=float, default=UNSET, metavar="M",
                    help="the MPC expert's clearance on the chief's flank, recording and DAgger "
                         "(ilsrd-record; None in the recipe: the keep-out margin)")
+    p.add_argument("--aggregation-coeff", type=float, default=UNSET, metavar="KAPPA",
+                   help="ilsrd's temporal aggregation κ (lerobot-train --policy.aggregation_coeff; DAgger's rollouts "
+                        "and the test stages fly the checkpoint's); None in the recipe: the preset's −0.1")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -220,6 +225,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--target-coverage must be in [0, 1], got {args.target_coverage}")
     if not 0 <= args.dart_sigma < math.inf:  # also refuses nan
         p.error(f"--dart-sigma must be finite and >= 0, got {args.dart_sigma}")
+    if args.aggregation_coeff is not None and not math.isfinite(args.aggregation_coeff):
+        p.error(f"--aggregation-coeff must be a finite number, got {args.aggregation_coeff}")
     if not (math.isfinite(args.dagger_decay_lr) and args.dagger_decay_lr >= 0):
         p.error(f"--dagger-decay-lr must be finite and >= 0, got {args.dagger_decay_lr}")
     if args.batch_size is not None and args.batch_size < 1:
@@ -261,7 +268,8 @@ def main(argv=None) -> None:
         *robust, *margin, *(["--resume"] if dataset.exists() else [])))
     # Vanilla BC is the paper's plain baseline: it learns from the demonstrations only, so it
     # trains before DAgger grows the dataset.
-    stages.run("train_ilsrd", train_command("ilsrd_cpu", args.ilsrd_steps, dataset, out / "train_ilsrd", args),
+    kappa = {} if args.aggregation_coeff is None else {"aggregation_coeff": args.aggregation_coeff}
+    stages.run("train_ilsrd", train_command("ilsrd_cpu", args.ilsrd_steps, dataset, out / "train_ilsrd", args, kappa),
                reset=out / "train_ilsrd")
     stages.run("train_vanilla_bc", train_command("vanilla_bc_cpu", args.bc_steps, dataset, out / "train_vanilla_bc",
                                                  args), reset=out / "train_vanilla_bc")
