@@ -185,7 +185,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "(ilsrd-record; None in the recipe: the keep-out margin)")
     p.add_argument("--aggregation-coeff", type=float, default=UNSET, metavar="KAPPA",
                    help="ilsrd's temporal aggregation κ (lerobot-train --policy.aggregation_coeff; DAgger's rollouts "
-                        "and the test stages fly the checkpoint's); None in the recipe: the preset's −0.1")
+                        "and the test stages fly the checkpoint's); None in the recipe: the preset's own")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
