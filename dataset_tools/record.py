@@ -79,6 +79,11 @@ FAULT_POINTS = ("merge-aggregated", "merge-staged", "merge-root-moved", "merge-s
                 "merge-part-removed")
 TARGET_COVERAGE_RANGE = (0.02, 3.0)  # m from the docking port (target coverage starts)
 TARGET_COVERAGE_SPEED = 0.05  # m/s, their top speed
+# Approach coverage starts (`coverage_start`): distance from the chief's centre (m, log-uniform),
+# aim point within this radius of the centre (m), and their top speed (m/s).
+APPROACH_COVERAGE_RANGE = (2.5, 40.0)
+APPROACH_AIM_RADIUS = 2.0
+APPROACH_COVERAGE_SPEED = 1.6
 # The controllers that label demonstrations: the paper's MPC (nominal model), the MPC planning on
 # each episode's true plant, a fast PD reference.
 EXPERTS = ("mpc", "mpc_privileged", "pd")
@@ -109,6 +114,8 @@ class RecordingSettings:
     max_initial_speed: float = 1.0
     # Fraction of coverage episodes that start near the docking port instead (`coverage_start`).
     target_coverage: float = 0.0
+    # Fraction that start heading at the chief, fast but still able to stop (`coverage_start`).
+    approach_coverage: float = 0.0
     # Per-episode plant and sensor ranges, the env's `randomize` ({key: [low, high]}; {}: none).
     randomize: dict = field(default_factory=dict)
     # DART: executed-action noise std as a fraction of the action bound (not with action_noise_std).
@@ -124,6 +131,12 @@ class RecordingSettings:
     expert_approach_brake: float | None = None
 
     def __post_init__(self):
+        for name in ("target_coverage", "approach_coverage"):
+            if not 0 <= getattr(self, name) <= 1:  # also refuses nan
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if self.target_coverage + self.approach_coverage > 1:
+            raise ValueError(f"target_coverage + approach_coverage must be <= 1 (fractions of the coverage "
+                             f"episodes), got {self.target_coverage!r} + {self.approach_coverage!r}")
         if self.dart_sigma and any(self.action_noise_std):
             raise ValueError(f"dart_sigma ({self.dart_sigma}) and action_noise_std ({self.action_noise_std}) both "
                              "set executed-action noise: pass one")
@@ -153,10 +166,10 @@ class RecordingSettings:
     @property
     def digest(self) -> str:
         """What keys the parts recorded with these settings (`provenance.settings_digest`); a zero
-        `target_coverage` or `dart_sigma`, an empty `randomize` and no expert options are
-        left out, so parts recorded before those fields keep their key."""
+        `target_coverage`, `approach_coverage` or `dart_sigma`, an empty `randomize` and no expert
+        options are left out, so parts recorded before those fields keep their key."""
         fields = asdict(self)
-        for name in ("target_coverage", "randomize", "dart_sigma"):
+        for name in ("target_coverage", "approach_coverage", "randomize", "dart_sigma"):
             if not fields[name]:
                 del fields[name]
         for name in ("expert_keep_out_margin", "expert_keep_out_flank_margin", "expert_approach_brake"):
@@ -209,7 +222,15 @@ def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.
     distance log-uniform in `TARGET_COVERAGE_RANGE` from it (outside the chief's keep-out
     sphere plus 10 cm) and a speed log-uniform in [1 mm/s, `TARGET_COVERAGE_SPEED`): the
     still, off-by-decimetres states where a learner that stalls short of the port sits, which
-    the expert, arriving with speed, never visits on its own."""
+    the expert, arriving with speed, never visits on its own.
+
+    With probability `approach_coverage` the start heads at the chief instead: at a distance
+    log-uniform in `APPROACH_COVERAGE_RANGE` from its centre, the velocity aimed at a point uniform
+    in the ball of `APPROACH_AIM_RADIUS` round the centre, at a speed uniform between 10 % and all
+    of v_stop = √(2·a·(ρ − R − 0.1 m)) (capped at `APPROACH_COVERAGE_SPEED`), the speed from which the
+    thrust bound a = min(max_thrust) still stops the deputy 10 cm outside the keep-out sphere R.
+    These are the states a learner that comes in too fast reaches just before it collides, which
+    the expert, braking early, never shows."""
     def direction() -> np.ndarray:
         u = rng.standard_normal(3)
         return u / np.linalg.norm(u)
@@ -217,12 +238,21 @@ def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.
     def log_uniform(lo: float, hi: float) -> float:
         return float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if hi > lo else lo
 
-    if settings.target_coverage > 0 and rng.uniform() < settings.target_coverage:  # no draw at 0: same starts as before
+    # no draw when both fractions are 0: the same starts as before they existed
+    kind = rng.uniform() if settings.target_coverage or settings.approach_coverage else 1.0
+    clear = settings.env_kwargs.get("keep_out_radius", TASK.keep_out_radius) + 0.1
+    if kind < settings.target_coverage:
         target = np.asarray(settings.env_kwargs.get("target_position", TASK.target_position), dtype=float)
-        clear = settings.env_kwargs.get("keep_out_radius", TASK.keep_out_radius) + 0.1
         while np.linalg.norm(r := target + log_uniform(*TARGET_COVERAGE_RANGE) * direction()) < clear:
             pass
         v = log_uniform(1e-3, TARGET_COVERAGE_SPEED) * direction()
+    elif kind < settings.target_coverage + settings.approach_coverage:
+        rho = log_uniform(*APPROACH_COVERAGE_RANGE)
+        r = rho * direction()
+        aim = APPROACH_AIM_RADIUS * rng.uniform() ** (1 / 3) * direction()
+        brake = min(TASK.max_thrust)
+        v_stop = min(APPROACH_COVERAGE_SPEED, math.sqrt(2.0 * brake * (rho - clear)))
+        v = rng.uniform(0.1, 1.0) * v_stop * (aim - r) / np.linalg.norm(aim - r)
     else:
         r = log_uniform(*settings.coverage_range) * direction()
         v = (log_uniform(1e-3, settings.max_initial_speed) if settings.max_initial_speed > 1e-3 else 0.0) * direction()
@@ -848,6 +878,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="coverage starts: speed log-uniform in [1 mm/s, this) m/s")
     p.add_argument("--target-coverage", type=float, default=0.0,
                    help="fraction of coverage episodes that start near the docking port, nearly still (0-1)")
+    p.add_argument("--approach-coverage", type=float, default=0.0,
+                   help="fraction of coverage episodes that start heading at the chief from 2.5-40 m, as fast as the "
+                        "thrust bound can still stop (0-1; with --target-coverage at most 1)")
     p.add_argument("--part-frames", type=int, default=PART_FRAMES,
                    help="episodes are recorded in parts of about this many frames: the unit lost on a kill and "
                         "of merge cost (~2 s a part); 1 = one part per episode")
@@ -881,8 +914,6 @@ def parse_args(argv=None) -> argparse.Namespace:
         randomize = parse_randomize(args.randomize or [])
     except ValueError as e:
         p.error(f"--randomize: {e}")
-    if not 0 <= args.target_coverage <= 1:  # also refuses nan
-        p.error(f"--target-coverage must be in [0, 1], got {args.target_coverage}")
     lo, hi = args.separation_range
     if not 0 < lo <= hi:
         p.error(f"--separation-range must satisfy 0 < LO <= HI, got {lo} {hi}")
@@ -904,13 +935,13 @@ def parse_args(argv=None) -> argparse.Namespace:
             action_noise_std=tuple(args.action_noise_std), separation_range=tuple(args.separation_range),
             max_initial_rate=args.max_initial_rate, coverage_steps=args.coverage_steps,
             coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed,
-            target_coverage=args.target_coverage, randomize=randomize, dart_sigma=args.dart_sigma,
-            expert_keep_out_margin=args.expert_keep_out_margin,
+            target_coverage=args.target_coverage, approach_coverage=args.approach_coverage, randomize=randomize,
+            dart_sigma=args.dart_sigma, expert_keep_out_margin=args.expert_keep_out_margin,
             expert_keep_out_flank_margin=args.expert_keep_out_flank_margin,
             expert_approach_brake=args.expert_approach_brake)
     except ValueError as e:
-        field_ = next((f for f in ("expert_keep_out_flank_margin", "expert_approach_brake") if f in str(e)),
-                      "expert_keep_out_margin")
+        field_ = next((f for f in ("target_coverage", "approach_coverage", "expert_keep_out_flank_margin",
+                                   "expert_approach_brake") if f in str(e)), "expert_keep_out_margin")
         p.error(f"--{field_.replace('_', '-')}: {e}")
     try:
         env = args.settings.make_env().unwrapped

@@ -137,6 +137,10 @@ def test_killed_recorder_resumes_from_its_parts(tmp_path):
     (["--expert-approach-brake", "0"], "--expert-approach-brake: expert_approach_brake must be in (0, 0.2] N/kg"),
     (["--expert-approach-brake", "nan"], "expert_approach_brake must be in (0, 0.2] N/kg (the thrust bound), got nan"),
     (["--expert", "pd", "--expert-approach-brake", "0.03"], "expert_approach_brake is an MPC expert's setting"),
+    (["--target-coverage", "nan"], "--target-coverage: target_coverage must be in [0, 1], got nan"),
+    (["--approach-coverage", "1.5"], "--approach-coverage: approach_coverage must be in [0, 1], got 1.5"),
+    (["--approach-coverage", "0.7", "--target-coverage", "0.4"],
+     "target_coverage + approach_coverage must be <= 1 (fractions of the coverage episodes), got 0.4 + 0.7"),
 ])
 def test_bad_arguments_are_clear_errors(argv, match, capsys, tmp_path):
     (tmp_path / "file").write_text("")
@@ -184,6 +188,51 @@ def test_target_coverage_starts_near_the_port_nearly_still():
                                       rec.coverage_start(np.random.default_rng([k, 2]), rec.RecordingSettings(
                                           target_coverage=0.0)))
     assert plain.digest == rec.RecordingSettings(target_coverage=0.0).digest != near.digest
+
+
+def test_approach_coverage_starts_head_at_the_chief_as_fast_as_it_can_still_stop(tmp_path):
+    """`approach_coverage`: that fraction of coverage starts lies 2.5-40 m from the chief's centre,
+    its velocity aimed within 2 m of the centre, at 10-100 % of the speed from which the thrust
+    bound stops 10 cm outside the keep-out sphere (v² = 2·a·(ρ − R − 0.1), the closed form);
+    with a target fraction the two kinds share the coverage; at 0 the starts are as before. The
+    privileged MPC, started from the fastest of them, stays out of the sphere."""
+    settings = rec.RecordingSettings(approach_coverage=0.5, target_coverage=0.2)
+    s = np.array([rec.coverage_start(np.random.default_rng([k, 2]), settings) for k in range(3000)])
+    r, v = s[:, :3], s[:, 3:6]
+    rho, speed = np.linalg.norm(r, axis=1), np.linalg.norm(v, axis=1)
+    t = -(r * v).sum(1) / speed ** 2  # time of closest approach on the straight line
+    miss = np.linalg.norm(r + t[:, None] * v, axis=1)
+    lo, hi = rec.APPROACH_COVERAGE_RANGE
+    kind = np.array([np.random.default_rng([k, 2]).uniform() for k in range(3000)])  # each start's first draw
+    heading = (0.2 <= kind) & (kind < 0.7)
+    assert ((t > 0) & (miss <= rec.APPROACH_AIM_RADIUS + 1e-9) & (rho >= lo) & (rho <= hi))[heading].all()
+    near_port = np.linalg.norm(r - np.array(TASK.target_position), axis=1) < 0.3  # as in the target test above
+    port_lo, port_hi = rec.TARGET_COVERAGE_RANGE
+    assert abs(heading.mean() - 0.5) < 0.04
+    assert abs(near_port.mean() - 0.2 * np.log(0.3 / port_lo) / np.log(port_hi / port_lo)) < 0.03
+    a, clear = min(TASK.max_thrust), TASK.keep_out_radius + 0.1
+    v_stop = np.minimum(rec.APPROACH_COVERAGE_SPEED, np.sqrt(2 * a * (rho[heading] - clear)))
+    ratio = speed[heading] / v_stop
+    assert ratio.min() >= 0.1 - 1e-9 and ratio.max() <= 1 + 1e-9 and abs(ratio.mean() - 0.55) < 0.03
+    assert speed[heading].max() > 0.95 * rec.APPROACH_COVERAGE_SPEED  # the cap binds from ~7.7 m out
+    plain = rec.RecordingSettings()
+    for k in range(20):
+        np.testing.assert_array_equal(rec.coverage_start(np.random.default_rng([k, 2]), plain),
+                                      rec.coverage_start(np.random.default_rng([k, 2]), rec.RecordingSettings(
+                                          approach_coverage=0.0)))
+    assert plain.digest == rec.RecordingSettings(approach_coverage=0.0).digest != rec.RecordingSettings(
+        approach_coverage=0.5).digest
+    with pytest.raises(ValueError, match=r"approach_coverage must be in \[0, 1\], got -0.1"):
+        rec.RecordingSettings(approach_coverage=-0.1)
+    # the fastest start within 5 m: the expert brakes and keeps out of the sphere
+    near = rho[heading] < 5.0
+    start = s[heading][near][np.argmax(ratio[near])]
+    expert_settings = rec.RecordingSettings(expert="mpc_privileged", expert_keep_out_margin=0.3,
+                                            expert_keep_out_flank_margin=1.0)
+    env = expert_settings.make_env()
+    traj = rollout(env, rec.make_expert("mpc_privileged", env, **expert_settings.expert_options()), seed=0,
+                   options={"initial_state": start.tolist()}, max_steps=150)
+    assert np.linalg.norm(traj.states[:, :3], axis=1).min() > TASK.keep_out_radius and traj.status != "crashed"
 
 
 def test_coverage_episodes_spread_over_the_state_space_and_are_recorded(tmp_path):
