@@ -57,10 +57,10 @@ class Both:
         return a
 
 
-def closed_loop_error(reference, other, seeds=range(3, 13), steps=150) -> float:
+def closed_loop_error(reference, other, seeds=range(3, 13), steps=150, **env_kwargs) -> float:
     """max |Δ action| / bound over every step of a batch of closed-loop episodes (one per seed)."""
     both = Both(reference, other)
-    envs = [gym.make("SpacecraftDocking-v0", max_episode_steps=steps) for _ in seeds]
+    envs = [gym.make("SpacecraftDocking-v0", max_episode_steps=steps, **env_kwargs) for _ in seeds]
     rollout_batch(envs, both, [{"seed": s} for s in seeds])
     return float(np.max(both.errors))
 
@@ -100,6 +100,23 @@ def test_open_loop_chunks_without_aggregation_are_exported_too(checkpoint, tmp_p
     spec = export(policy, tmp_path / "onnx", checkpoint_digest(policy))
     assert not spec["temporal_aggregation"] and spec["n_action_steps"] == 4
     assert closed_loop_error(PolicyController(policy), OnnxController(tmp_path / "onnx"), steps=30) <= EQUIVALENCE
+
+
+def test_keep_out_features_train_through_lerobot_train_and_export(tiny_dataset, tmp_path):
+    """`--policy.keep_out_features=true` reaches the checkpoint, and its exported graph computes the
+    same features: per-step actions equal PyTorch's in closed loop from starts 3-8 m from the chief,
+    where the features do not saturate."""
+    train_dir = tmp_path / "train"
+    run([BIN / "lerobot-train", "--policy.type=ilsrd", f"--dataset.repo_id={REPO}", f"--dataset.root={tiny_dataset}",
+         "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0",
+         "--steps=2", "--batch_size=4", "--save_freq=2", "--policy.chunk_size=6", "--policy.chunk_stride=2",
+         "--policy.keep_out_features=true", f"--output_dir={train_dir}"], tmp_path)
+    policy = train_dir / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((policy / "config.json").read_text())["keep_out_features"] is True
+    (tmp_path / "onnx").mkdir()
+    export(policy, tmp_path / "onnx", checkpoint_digest(policy))
+    assert closed_loop_error(PolicyController(policy), OnnxController(tmp_path / "onnx"), steps=60,
+                             separation_range=(3.0, 8.0)) <= EQUIVALENCE
 
 
 def test_vanilla_bc_exports_its_one_action_per_step(tiny_dataset, tmp_path):

@@ -322,6 +322,10 @@ def test_the_paper_preset_is_table_1_and_section_3_3():
     ({}, True), ({"pre_norm": True}, True), ({"positional_embedding": "paper"}, False),
     ({"decoder_target": "zero"}, True), ({"decoder_target": "learnable"}, False),
     ({"multiscale_features": False, "action_transform": "none"}, True),
+    # (a 0.1 m sphere: these random states lie ~1-3 m out, not at its surface, where the stopping
+    # deceleration's 1/gap amplifies float32 rounding)
+    ({"keep_out_features": True, "keep_out_radius": 0.1}, True),
+    ({"keep_out_features": True, "keep_out_radius": 0.1, "multiscale_features": False}, True),
     ({"feedforward_activation": "gelu", "n_encoder_layers": 2, "n_decoder_layers": 3, "chunk_stride": 1}, True)])
 def test_the_compact_network_is_dense_chunk_rewritten(kw, one_token):
     policy = ILSRDPolicy(config(**kw), dataset_stats=STATS).eval()
@@ -332,8 +336,29 @@ def test_the_compact_network_is_dense_chunk_rewritten(kw, one_token):
     compact = CompactNetwork(policy).eval()
     assert compact.decoder[0].identical == one_token and compact.head_folded
     state = torch.randn(9, 13, generator=g)
-    with torch.no_grad():
-        torch.testing.assert_close(compact(state), policy.dense_chunk(state), rtol=1e-4, atol=2e-5)
+    with torch.no_grad():  # float32, normalisation folded into the weights: the roundings differ (~3e-5 seen)
+        torch.testing.assert_close(compact(state), policy.dense_chunk(state), rtol=1e-4, atol=5e-5)
+
+
+def test_keep_out_features_are_the_gap_closing_speed_and_stopping_deceleration():
+    """At hand-placed states: 4 m from the chief's centre closing at 0.8 m/s stops at the 1 m
+    sphere with 0.8²/(2·3) N/kg; receding gives no deceleration; the features reach ψ_s (three more
+    inputs; off by default, so checkpoints from before keep their shapes)."""
+    from lerobot_ilsrd.policies.ilsrd.modeling_ilsrd import KEEP_OUT_SCALES, keep_out_features
+
+    states = torch.zeros(3, 13)
+    states[:, 6] = 1.0
+    states[0, :6] = torch.tensor([0.0, 4.0, 0.0, 0.0, -0.8, 0.0])  # on +y, towards the centre
+    states[1, :6] = torch.tensor([3.0, 0.0, 4.0, 0.3, 0.0, 0.4])  # 5 m out, receding at 0.5 m/s
+    states[2, :6] = torch.tensor([0.6, 0.0, 0.8, 0.0, 0.0, 0.0])  # inside the sphere: the gap's 1 mm floor
+    g, c, a = KEEP_OUT_SCALES
+    want = torch.tanh(torch.tensor([[3.0 / g, 0.8 / c, 0.8 ** 2 / 6.0 / a], [4.0 / g, -0.5 / c, 0.0],
+                                    [1e-3 / g, 0.0, 0.0]]))
+    torch.testing.assert_close(keep_out_features(states, 1.0), want)
+    on, off = ILSRDPolicy(config(keep_out_features=True), dataset_stats=STATS), ILSRDPolicy(config(), dataset_stats=STATS)
+    assert not off.config.keep_out_features and on.model.state_encoder.proj.in_features == off.model.state_encoder.proj.in_features + 3
+    with pytest.raises(ConfigFieldError, match="keep_out_radius must be a finite number >= 0, got -1.0"):
+        config(keep_out_radius=-1.0)
 
 
 def test_an_attention_whose_output_bias_cannot_move_onto_its_values_still_traces(monkeypatch):

@@ -27,7 +27,7 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from ...envs import dynamics as dyn
-from .modeling_ilsrd import densify
+from .modeling_ilsrd import KEEP_OUT_FEATURES, densify, keep_out_features
 
 
 def _affine(fn, size: int) -> tuple[Tensor, Tensor]:
@@ -215,7 +215,13 @@ class CompactNetwork(nn.Module):
             flip = torch.ones(13)
             flip[7:10] = -1.0
             self.register_buffer("flip", flip)
-            self.register_buffer("feature_weight", w[:, dyn.STATE_DIM:].T.contiguous())
+            self.register_buffer("feature_weight", w[:, dyn.STATE_DIM:dyn.STATE_DIM + len(enc.scales)].T.contiguous())
+        self.keep_out = enc.keep_out
+        if self.keep_out:  # the physical r, v (p ⊙ x + c) → `keep_out_features`, ψ_s's last columns
+            self.keep_out_radius = enc.keep_out_radius
+            self.register_buffer("physical_scale", p[:6].contiguous())
+            self.register_buffer("physical_offset", c[:6].contiguous())
+            self.register_buffer("keep_out_weight", w[:, -KEEP_OUT_FEATURES:].T.contiguous())
         # Encoder memory tokens: [φ_z(0), ψ_s(s)] (+ positions on queries and keys).
         self.register_buffer("memory_first", torch.stack([_const(model.latent_proj.bias), torch.zeros(config.dim_model)]))
         self.register_buffer("memory_select", torch.tensor([[0.0], [1.0]]))
@@ -266,11 +272,14 @@ class CompactNetwork(nn.Module):
     def state_embedding(self, x: Tensor) -> Tensor:
         """ψ_s(s) (B, d) from the input state (B, 13)."""
         s = self.state_proj(x)
-        if not self.multiscale:
-            return s
-        e = self.error(x)
-        e = torch.where(e[:, 6:7] < 0, e * self.flip, e)  # the q_e,w ≥ 0 hemisphere
-        return torch.addmm(s, torch.tanh(e @ self.features), self.feature_weight)
+        if self.multiscale:
+            e = self.error(x)
+            e = torch.where(e[:, 6:7] < 0, e * self.flip, e)  # the q_e,w ≥ 0 hemisphere
+            s = torch.addmm(s, torch.tanh(e @ self.features), self.feature_weight)
+        if self.keep_out:
+            physical = torch.addcmul(self.physical_offset, x[:, :6], self.physical_scale)
+            s = torch.addmm(s, keep_out_features(physical, self.keep_out_radius), self.keep_out_weight)
+        return s
 
     def forward(self, state: Tensor) -> Tensor:
         s = self.state_embedding(state)

@@ -92,7 +92,11 @@ class ILSRDConfig(PreTrainedConfig):
         lead-in (the lead-in's actions are the expert's labels, not what was flown).
         "thrust_authority": its 3 velocity components alone.
     State embedding: multiscale_features adds saturating features of the error to the docking
-        target at feature_scale_factors × the docking tolerances (see `StateEncoder`).
+        target at feature_scale_factors × the docking tolerances (see `StateEncoder`);
+        keep_out_features adds three of the chief: the gap to its keep-out sphere
+        (keep_out_radius, m), the closing speed on its centre and the deceleration that stops the
+        deputy at the sphere, the quantities a braking decision turns on and which the network
+        would otherwise have to compose from the position relative to the port.
     Optimiser: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm);
         scheduler_decay_lr: None keeps the rate constant, a number decays it along a cosine to
         that value over each lerobot-train run's --steps.
@@ -122,6 +126,8 @@ class ILSRDConfig(PreTrainedConfig):
 
     # State embedding ψ_s (see modeling_ilsrd.StateEncoder) and the docking target it refers to.
     multiscale_features: bool = True
+    keep_out_features: bool = False
+    keep_out_radius: float = TASK.keep_out_radius
     feature_scale_factors: list[float] = field(default_factory=lambda: [1.0, 10.0, 100.0, 1000.0])
     target_position: list[float] = field(default_factory=lambda: list(TASK.target_position))
     target_quaternion: list[float] = field(default_factory=lambda: list(TASK.target_quaternion))
@@ -187,8 +193,8 @@ class ILSRDConfig(PreTrainedConfig):
         checks.integer("history_steps", self.history_steps, minimum=0)
         checks.choice("history_encoding", self.history_encoding, HISTORY_ENCODINGS)
         checks.positive("authority_prior_std", self.authority_prior_std)
-        for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "pre_norm", "use_vae",
-                     "history_actions"):
+        for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "keep_out_features",
+                     "pre_norm", "use_vae", "history_actions"):
             checks.boolean(name, getattr(self, name))
         if self.history_encoding != "steps" and not (self.history_steps and self.history_actions is True):
             raise ValueError(f"history_encoding {self.history_encoding!r} estimates from the past actions: it needs history_steps >= 1 "
@@ -221,6 +227,7 @@ class ILSRDConfig(PreTrainedConfig):
         if not self.feature_scale_factors:
             raise ValueError("feature_scale_factors must not be empty")
         checks.numbers("target_position", self.target_position, 3)
+        checks.number("keep_out_radius", self.keep_out_radius, minimum=0)
         checks.unit_quaternion("target_quaternion", self.target_quaternion)
         checks.numbers("tolerances", self.tolerances, 4, minimum=0, strict=True)
         checks.numbers("action_transform_scale", self.action_transform_scale, ACTION_DIM, minimum=0, strict=True)

@@ -43,13 +43,33 @@ RESPONSE = [3, 4, 5, 10, 11, 12]  # the state components a one-step command move
 ESTIMATED = {"authority": slice(0, 6), "thrust_authority": slice(0, 3)}  # authority_estimate's components by encoding
 
 
+KEEP_OUT_FEATURES = 3
+# Their scales: a gap of 5 m, a closing speed of 1 m/s, a deceleration of the 0.2 N/kg thrust bound.
+KEEP_OUT_SCALES = (5.0, 1.0, 0.2)
+
+
+def keep_out_features(state_phys: Tensor, keep_out_radius: float) -> Tensor:
+    """(…, 3) from physical states (…, 13): tanh of the gap g = ‖r‖ − R to the chief's keep-out
+    sphere (m), of the closing speed c = −r·v/‖r‖ on its centre (m/s) and of the deceleration
+    max(c, 0)²/(2·g) (N/kg) that stops the deputy at the sphere, each over `KEEP_OUT_SCALES`
+    (g floored at 1 mm, as inside the sphere the episode has ended)."""
+    r, v = state_phys[..., :3], state_phys[..., 3:6]
+    rho = torch.linalg.vector_norm(r, dim=-1, keepdim=True).clamp_min(1e-6)
+    gap = (rho - keep_out_radius).clamp_min(1e-3)
+    closing = -(r * v).sum(-1, keepdim=True) / rho
+    need = closing.clamp_min(0.0).square() / (2.0 * gap)
+    g, c, a = KEEP_OUT_SCALES
+    return torch.tanh(torch.cat([gap / g, closing / c, need / a], dim=-1))
+
+
 class StateEncoder(nn.Module):
     """ψ_s: a linear embedding of the normalised state and, with `multiscale_features`, of
     tanh(e / (c·tol)) for each scale factor c, where e is the physical error to the docking target
     (r − r̂ in m, v in m/s, the vector part of q̂⁻¹ ⊗ q in its q_w ≥ 0 hemisphere, ω in rad/s)
     and tol its docking tolerance. Normalised by the dataset's spread alone, a 5 cm error is
     ~1e-3 of a 50 m range; the saturating features give the network gain at every scale, and
-    the hemisphere makes q and −q the same input."""
+    the hemisphere makes q and −q the same input. With `keep_out_features`, also
+    `keep_out_features` of the state."""
 
     def __init__(self, config: ILSRDConfig):
         super().__init__()
@@ -60,7 +80,9 @@ class StateEncoder(nn.Module):
         self.register_buffer("target_position", torch.tensor(config.target_position))
         # q̂⁻¹, under the buffer name saved checkpoints carry.
         self.register_buffer("target_conj", torch.tensor(dyn.quat_conj(config.target_quaternion)))
-        extra = len(self.scales) if self.multiscale else 0
+        self.keep_out = config.keep_out_features
+        self.keep_out_radius = float(config.keep_out_radius)
+        extra = (len(self.scales) if self.multiscale else 0) + (KEEP_OUT_FEATURES if self.keep_out else 0)
         self.proj = nn.Linear(dyn.STATE_DIM + extra, config.dim_model)
 
     def error(self, state: Tensor) -> Tensor:
@@ -70,11 +92,13 @@ class StateEncoder(nn.Module):
         return torch.cat([state[..., :3] - self.target_position, state[..., 3:6], qe[..., 1:], state[..., 10:13]], -1)
 
     def forward(self, state: Tensor, state_phys: Tensor) -> Tensor:
-        if not self.multiscale:
-            return self.proj(state)
-        k = len(self.scales) // 12
-        feats = torch.tanh(self.error(state_phys).tile(k) / self.scales)
-        return self.proj(torch.cat([state, feats], dim=-1))
+        parts = [state]
+        if self.multiscale:
+            k = len(self.scales) // 12
+            parts.append(torch.tanh(self.error(state_phys).tile(k) / self.scales))
+        if self.keep_out:
+            parts.append(keep_out_features(state_phys, self.keep_out_radius))
+        return self.proj(torch.cat(parts, dim=-1))
 
 
 class ILSRD(nn.Module):
