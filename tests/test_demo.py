@@ -9,7 +9,7 @@ import sys
 
 from conftest import ENV
 
-TINY = ["--recipe", "nominal", "--expert", "pd", "--randomize", "mild", "--dart-sigma", "0.05", "--aggregation-coeff", "-0.3", "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
+TINY = ["--recipe", "nominal", "--expert", "pd", "--randomize", "mild", "--dart-sigma", "0.05", "--aggregation-coeff", "-0.3", "--keep-out-features", "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
         "--coverage-steps", "10", "--ilsrd-steps", "2", "--bc-steps", "2", "--batch-size", "4", "--dagger-rounds", "1",
         "--dagger-rollouts", "1", "--label-every", "15", "--segment-steps", "5", "--dagger-train-steps", "2",
         "--validation-episodes", "1", "--test-episodes", "1", "--workers", "1", "--num-workers", "0"]
@@ -43,7 +43,8 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
     assert validation and all(r["env_kwargs"] == {"randomize": recording["randomize"]} for r in validation)
     from lerobot_ilsrd.workflows.dagger import final_checkpoint
     for model in (out / "train_ilsrd" / "checkpoints" / "last" / "pretrained_model", final_checkpoint(out / "dagger")):
-        assert json.loads((model / "config.json").read_text())["aggregation_coeff"] == -0.3  # κ: trained, DAgger, tested
+        config = json.loads((model / "config.json").read_text())  # κ and the features: trained, DAgger, tested
+        assert config["aggregation_coeff"] == -0.3 and config["keep_out_features"] is True
 
     again = demo(out)  # finished stages are skipped
     assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 6
@@ -63,12 +64,15 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
     assert (robust.randomize, robust.expert, robust.dart_sigma) == (["wide"], "mpc_privileged", 0.0)
     assert (robust.expert_keep_out_margin, robust.expert_keep_out_flank_margin) == (0.3, 1.0)
     assert robust.aggregation_coeff == -0.5 and run_settings(robust)["aggregation_coeff"] == -0.5
+    assert robust.keep_out_features is True and run_settings(robust)["keep_out_features"] is True
+    assert parse_args(["--no-keep-out-features"]).keep_out_features is False
     assert parse_args(["--expert-keep-out-flank-margin", "0.6"]).expert_keep_out_flank_margin == 0.6  # a flag wins
     line = (Path(__file__).parents[1] / "Makefile").read_text().split("\ndemo-nominal:", 1)[1].split("\n\n", 1)[0]
     nominal = parse_args(shlex.split(line.split("lerobot_ilsrd.workflows.demo", 1)[1]))
     assert {k: getattr(nominal, k) for k in RECIPES["nominal"]} == {
         "expert": "mpc", "randomize": None, "dart_sigma": 0.0, "expert_keep_out_margin": None,
-        "expert_keep_out_flank_margin": None, "aggregation_coeff": None}
+        "expert_keep_out_flank_margin": None, "aggregation_coeff": None, "keep_out_features": False}
     assert not set(run_settings(nominal)) & {"recipe", "randomize", "dart_sigma", "expert_keep_out_margin",
-                                              "expert_keep_out_flank_margin", "aggregation_coeff"} and run_settings(nominal)["expert"] == "mpc"
+                                              "expert_keep_out_flank_margin", "aggregation_coeff", "keep_out_features"} \
+        and run_settings(nominal)["expert"] == "mpc"
     assert run_settings(robust)["expert_keep_out_flank_margin"] == 1.0

@@ -57,9 +57,11 @@ STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval",
 # The expert, plants and κ of each recipe (None: the recorder's, or the preset's, own default).
 RECIPES = {
     "robust": {"expert": "mpc_privileged", "randomize": ["wide"], "dart_sigma": 0.0,
-               "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0, "aggregation_coeff": -0.5},
+               "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0, "aggregation_coeff": -0.5,
+               "keep_out_features": True},
     "nominal": {"expert": "mpc", "randomize": None, "dart_sigma": 0.0,
-                "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None, "aggregation_coeff": None},
+                "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None, "aggregation_coeff": None,
+                "keep_out_features": False},
 }
 UNSET = object()  # a recipe's flag not given on the command line
 
@@ -171,7 +173,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
     p.add_argument("--recipe", choices=RECIPES, default="robust",
-                   help="the expert, plants and κ (the six flags below, each overriding it when given)")
+                   help="the expert, plants, κ and the keep-out features (the seven flags below, each overriding it when given)")
     p.add_argument("--expert", choices=EXPERTS, default=UNSET, help="the labeller, recording and DAgger (ilsrd-record)")
     p.add_argument("--randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
                    help="record and roll out DAgger on per-episode plants drawn from these ranges (ilsrd-record)")
@@ -186,6 +188,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--aggregation-coeff", type=float, default=UNSET, metavar="KAPPA",
                    help="ilsrd's temporal aggregation κ (lerobot-train --policy.aggregation_coeff; DAgger's rollouts "
                         "and the test stages fly the checkpoint's); None in the recipe: the preset's own")
+    p.add_argument("--keep-out-features", action=argparse.BooleanOptionalAction, default=UNSET,
+                   help="ilsrd's state embedding sees the gap to the chief's keep-out sphere, the closing speed and "
+                        "the deceleration that stops at it (lerobot-train --policy.keep_out_features)")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -268,8 +273,9 @@ def main(argv=None) -> None:
         *robust, *margin, *(["--resume"] if dataset.exists() else [])))
     # Vanilla BC is the paper's plain baseline: it learns from the demonstrations only, so it
     # trains before DAgger grows the dataset.
-    kappa = {} if args.aggregation_coeff is None else {"aggregation_coeff": args.aggregation_coeff}
-    stages.run("train_ilsrd", train_command("ilsrd_cpu", args.ilsrd_steps, dataset, out / "train_ilsrd", args, kappa),
+    policy = {**({} if args.aggregation_coeff is None else {"aggregation_coeff": args.aggregation_coeff}),
+              **({"keep_out_features": True} if args.keep_out_features else {})}
+    stages.run("train_ilsrd", train_command("ilsrd_cpu", args.ilsrd_steps, dataset, out / "train_ilsrd", args, policy),
                reset=out / "train_ilsrd")
     stages.run("train_vanilla_bc", train_command("vanilla_bc_cpu", args.bc_steps, dataset, out / "train_vanilla_bc",
                                                  args), reset=out / "train_vanilla_bc")
