@@ -64,8 +64,8 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
     assert (robust.randomize, robust.expert, robust.dart_sigma) == (["wide"], "mpc_privileged", 0.0)
     assert (robust.expert_keep_out_margin, robust.expert_keep_out_flank_margin) == (0.3, 1.0)
     assert robust.aggregation_coeff == -0.5 and run_settings(robust)["aggregation_coeff"] == -0.5
-    assert robust.keep_out_features is True and run_settings(robust)["keep_out_features"] is True
-    assert parse_args(["--no-keep-out-features"]).keep_out_features is False
+    assert robust.keep_out_features is False and "keep_out_features" not in run_settings(robust)  # resumes older runs
+    assert parse_args(["--keep-out-features"]).keep_out_features is True
     assert parse_args(["--expert-keep-out-flank-margin", "0.6"]).expert_keep_out_flank_margin == 0.6  # a flag wins
     line = (Path(__file__).parents[1] / "Makefile").read_text().split("\ndemo-nominal:", 1)[1].split("\n\n", 1)[0]
     nominal = parse_args(shlex.split(line.split("lerobot_ilsrd.workflows.demo", 1)[1]))

@@ -58,7 +58,7 @@ STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval",
 RECIPES = {
     "robust": {"expert": "mpc_privileged", "randomize": ["wide"], "dart_sigma": 0.0,
                "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0, "aggregation_coeff": -0.5,
-               "keep_out_features": True},
+               "keep_out_features": False},
     "nominal": {"expert": "mpc", "randomize": None, "dart_sigma": 0.0,
                 "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None, "aggregation_coeff": None,
                 "keep_out_features": False},
