@@ -328,6 +328,7 @@ def test_the_paper_preset_is_table_1_and_section_3_3():
     ({"keep_out_features": True, "keep_out_radius": 0.1, "multiscale_features": False}, True),
     ({"feedforward_activation": "gelu", "n_encoder_layers": 2, "n_decoder_layers": 3, "chunk_stride": 1}, True)])
 def test_the_compact_network_is_dense_chunk_rewritten(kw, one_token):
+    torch.manual_seed(0)  # the initial weights too: float32 rounding then does not depend on the tests run before
     policy = ILSRDPolicy(config(**kw), dataset_stats=STATS).eval()
     g = torch.Generator().manual_seed(1)
     with torch.no_grad():  # off the initialisation's zeros and ones (biases, LayerNorms, the learned target)

@@ -27,7 +27,7 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from ...envs import dynamics as dyn
-from .modeling_ilsrd import KEEP_OUT_FEATURES, densify, keep_out_features
+from .modeling_ilsrd import KEEP_OUT_SCALES, densify, keep_out_features
 
 
 def _affine(fn, size: int) -> tuple[Tensor, Tensor]:
@@ -221,7 +221,7 @@ class CompactNetwork(nn.Module):
             self.keep_out_radius = enc.keep_out_radius
             self.register_buffer("physical_scale", p[:6].contiguous())
             self.register_buffer("physical_offset", c[:6].contiguous())
-            self.register_buffer("keep_out_weight", w[:, -KEEP_OUT_FEATURES:].T.contiguous())
+            self.register_buffer("keep_out_weight", w[:, -len(KEEP_OUT_SCALES):].T.contiguous())
         # Encoder memory tokens: [φ_z(0), ψ_s(s)] (+ positions on queries and keys).
         self.register_buffer("memory_first", torch.stack([_const(model.latent_proj.bias), torch.zeros(config.dim_model)]))
         self.register_buffer("memory_select", torch.tensor([[0.0], [1.0]]))

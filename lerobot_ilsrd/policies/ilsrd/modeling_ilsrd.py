@@ -43,8 +43,7 @@ RESPONSE = [3, 4, 5, 10, 11, 12]  # the state components a one-step command move
 ESTIMATED = {"authority": slice(0, 6), "thrust_authority": slice(0, 3)}  # authority_estimate's components by encoding
 
 
-KEEP_OUT_FEATURES = 3
-# Their scales: a gap of 5 m, a closing speed of 1 m/s, a deceleration of the 0.2 N/kg thrust bound.
+# `keep_out_features`' scales: a gap of 5 m, a closing speed of 1 m/s, a deceleration of the 0.2 N/kg thrust bound.
 KEEP_OUT_SCALES = (5.0, 1.0, 0.2)
 
 
@@ -82,7 +81,7 @@ class StateEncoder(nn.Module):
         self.register_buffer("target_conj", torch.tensor(dyn.quat_conj(config.target_quaternion)))
         self.keep_out = config.keep_out_features
         self.keep_out_radius = float(config.keep_out_radius)
-        extra = (len(self.scales) if self.multiscale else 0) + (KEEP_OUT_FEATURES if self.keep_out else 0)
+        extra = (len(self.scales) if self.multiscale else 0) + (len(KEEP_OUT_SCALES) if self.keep_out else 0)
         self.proj = nn.Linear(dyn.STATE_DIM + extra, config.dim_model)
 
     def error(self, state: Tensor) -> Tensor:
