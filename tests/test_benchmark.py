@@ -288,3 +288,51 @@ def test_collision_sites_against_closed_forms_and_a_real_benchmark_folder(tmp_pa
     capsys.readouterr()
     collisions.main([str(tmp_path / "ram")])
     assert "| test | `{}` | 2 | 2 |" in capsys.readouterr().out
+
+
+def test_braking_fit_selects_approaches_and_compares_braking_against_closed_forms(checkpoint, tiny_dataset, capsys):
+    """The offline fit test: frames are chosen by distance from the chief's centre and closing
+    speed as hand-placed states say; a controller braking at half its labels shows a shortfall of
+    the other half and a perfect correlation; every action is a first one after a reset; the CLI
+    on a real checkpoint and recording counts every frame when the range takes them all, and
+    refuses bad ranges naming the flag."""
+    from lerobot_ilsrd.benchmark import braking_fit
+
+    states = np.zeros((4, 13))
+    states[:, 0] = [3.0, 3.0, 8.0, 1.0]  # m along x from the chief's centre
+    states[:, 3] = [-0.6, 0.6, -0.6, -0.6]  # m/s: closing, receding, closing (too far), closing (too near)
+    assert braking_fit.approach_mask(states, 2.0, 5.0, 0.5).tolist() == [True, False, False, False]
+
+    class HalfBrake:  # thrust along r̂ at half the label's magnitude, scaled per state
+        resets = 0
+
+        def reset(self):
+            self.resets += 1
+
+        def act_batch(self, s):
+            r = s[:, :3] / np.linalg.norm(s[:, :3], axis=1, keepdims=True)
+            return np.c_[r * (0.05 * np.abs(s[:, :1])), np.zeros((len(s), 3))]
+
+    rng = np.random.default_rng(1)
+    s = np.zeros((1200, 13))
+    s[:, :3] = rng.normal(size=(1200, 3)) * 3
+    s[:, 3:6] = -s[:, :3] * 0.3  # every frame closes on the chief's centre
+    controller = HalfBrake()
+    labels = 2 * controller.act_batch(s)
+    r = braking_fit.fit(controller, s, labels, braking_fit.approach_mask(s, 2.0, 5.0, 0.5))
+    mask = braking_fit.approach_mask(s, 2.0, 5.0, 0.5)
+    half = 0.05 * np.abs(s[mask, 0])
+    assert r["frames"] == mask.sum() > 10 and r["correlation"] == pytest.approx(1.0)
+    assert r["policy"] == pytest.approx(np.percentile(half, [50, 90]).tolist())
+    assert r["shortfall"] == pytest.approx(float(np.median(half)))
+    assert controller.resets == -(-(mask.sum() + len(s)) // braking_fit.BATCH)  # one reset a batch (all 1,200 sampled)
+
+    frames = len(braking_fit.dataset_frames(tiny_dataset)[0])
+    braking_fit.main([str(checkpoint), str(tiny_dataset), "--range", "0", "1e6", "--min-closing=-1e6"])
+    out = capsys.readouterr().out
+    assert f"closing at >= -1e+06 m/s: {frames}\n" in out and "median thrust error over" in out
+    for bad, message in ((["--range", "5", "2"], "--range needs 0 <= LOW < HIGH (m), got 5 2"),
+                         (["--min-closing", "nan"], "--min-closing must be finite, got nan")):
+        with pytest.raises(SystemExit):
+            braking_fit.main([str(checkpoint), str(tiny_dataset), *bad])
+        assert message in capsys.readouterr().err

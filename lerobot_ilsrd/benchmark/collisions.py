@@ -38,18 +38,30 @@ def collision_site(states: np.ndarray, port=TASK.target_position) -> dict:
     t = int(np.argmax(distance < CLOSING_RANGE))
     return {"at_port": bool(np.linalg.norm(r - port, axis=1).min() < NEAR_PORT),
             "angle_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))),
-            "closing_speed": float(-(r[t] @ states[t, 3:6]) / distance[t])}
+            "closing_speed": float(closing_speed(states[t:t + 1])[0])}
+
+
+def braking(states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Commanded thrust along r̂, away from the chief's centre (N/kg), per step: states (T, 13) and
+    their LVLH actions (T, 6)."""
+    r = states[:, :3]
+    return (actions[:, :3] * r).sum(axis=1) / np.linalg.norm(r, axis=1)
+
+
+def closing_speed(states: np.ndarray) -> np.ndarray:
+    """−v·r/‖r‖ (m/s), per state (T, 13): positive while closing on the chief's centre."""
+    r = states[:, :3]
+    return -(r * states[:, 3:6]).sum(axis=1) / np.linalg.norm(r, axis=1)
 
 
 def peak_braking(states: np.ndarray, actions: np.ndarray) -> float | None:
-    """The largest commanded thrust along r̂, away from the chief (N/kg, the LVLH actions (T, 6)),
-    over the steps within `CLOSING_RANGE` of its centre while closing on it; None if there are none."""
-    r, v = states[:-1, :3], states[:-1, 3:6]
-    distance = np.linalg.norm(r, axis=1)
-    closing = (distance < CLOSING_RANGE) & ((r * v).sum(axis=1) < 0)
+    """The largest `braking` of an episode's actions (T, 6) over its steps within `CLOSING_RANGE`
+    of the chief's centre while closing on it (states (T+1, 13)); None if there are none."""
+    s = states[:-1]
+    closing = (np.linalg.norm(s[:, :3], axis=1) < CLOSING_RANGE) & (closing_speed(s) > 0)
     if not closing.any():
         return None
-    return float(((actions[:, :3] * r).sum(axis=1) / distance)[closing].max())
+    return float(braking(s, actions)[closing].max())
 
 
 def _median_max(values: list[float], digits: int) -> list[float]:
