@@ -79,8 +79,9 @@ FAULT_POINTS = ("merge-aggregated", "merge-staged", "merge-root-moved", "merge-s
                 "merge-part-removed")
 TARGET_COVERAGE_RANGE = (0.02, 3.0)  # m from the docking port (target coverage starts)
 TARGET_COVERAGE_SPEED = 0.05  # m/s, their top speed
-# Approach coverage starts (`coverage_start`): distance from the chief's centre (m, log-uniform),
-# aim point within this radius of the centre (m), and their top speed (m/s).
+# Approach coverage starts (`coverage_start`): default distance from the chief's centre (m,
+# log-uniform; `RecordingSettings.approach_range`), aim point within this radius of the centre (m),
+# and their top speed (m/s).
 APPROACH_COVERAGE_RANGE = (2.5, 40.0)
 APPROACH_AIM_RADIUS = 2.0
 APPROACH_COVERAGE_SPEED = 1.6
@@ -114,8 +115,10 @@ class RecordingSettings:
     max_initial_speed: float = 1.0
     # Fraction of coverage episodes that start near the docking port instead (`coverage_start`).
     target_coverage: float = 0.0
-    # Fraction that start heading at the chief, fast but still able to stop (`coverage_start`).
+    # Fraction that start heading at the chief, fast but still able to stop, and their distance
+    # from its centre (m, log-uniform) (`coverage_start`).
     approach_coverage: float = 0.0
+    approach_range: tuple[float, float] = APPROACH_COVERAGE_RANGE
     # Per-episode plant and sensor ranges, the env's `randomize` ({key: [low, high]}; {}: none).
     randomize: dict = field(default_factory=dict)
     # DART: executed-action noise std as a fraction of the action bound (not with action_noise_std).
@@ -137,6 +140,11 @@ class RecordingSettings:
         if self.target_coverage + self.approach_coverage > 1:
             raise ValueError(f"target_coverage + approach_coverage must be <= 1 (fractions of the coverage "
                              f"episodes), got {self.target_coverage!r} + {self.approach_coverage!r}")
+        lo, hi = self.approach_range
+        clear = self.env_kwargs.get("keep_out_radius", TASK.keep_out_radius) + 0.1
+        if not (math.isfinite(lo) and math.isfinite(hi) and clear < lo <= hi):
+            raise ValueError(f"approach_range must satisfy {clear:g} < LO <= HI (m from the chief's centre: outside "
+                             f"its keep-out sphere plus 10 cm), got {lo!r} {hi!r}")
         if self.dart_sigma and any(self.action_noise_std):
             raise ValueError(f"dart_sigma ({self.dart_sigma}) and action_noise_std ({self.action_noise_std}) both "
                              "set executed-action noise: pass one")
@@ -166,9 +174,12 @@ class RecordingSettings:
     @property
     def digest(self) -> str:
         """What keys the parts recorded with these settings (`provenance.settings_digest`); a zero
-        `target_coverage`, `approach_coverage` or `dart_sigma`, an empty `randomize` and no expert
-        options are left out, so parts recorded before those fields keep their key."""
+        `target_coverage`, `approach_coverage` or `dart_sigma`, an empty `randomize`, the default
+        `approach_range` and no expert options are left out, so parts recorded before those fields
+        keep their key."""
         fields = asdict(self)
+        if self.approach_range == APPROACH_COVERAGE_RANGE:
+            del fields["approach_range"]
         for name in ("target_coverage", "approach_coverage", "randomize", "dart_sigma"):
             if not fields[name]:
                 del fields[name]
@@ -225,7 +236,7 @@ def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.
     the expert, arriving with speed, never visits on its own.
 
     With probability `approach_coverage` the start heads at the chief instead: at a distance
-    log-uniform in `APPROACH_COVERAGE_RANGE` from its centre, the velocity aimed at a point uniform
+    log-uniform in `approach_range` from its centre, the velocity aimed at a point uniform
     in the ball of `APPROACH_AIM_RADIUS` round the centre, at a speed uniform between 10 % and all
     of v_stop = √(2·a·(ρ − R − 0.1 m)) (capped at `APPROACH_COVERAGE_SPEED`), the speed from which the
     thrust bound a = min(max_thrust) still stops the deputy 10 cm outside the keep-out sphere R.
@@ -247,7 +258,7 @@ def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.
             pass
         v = log_uniform(1e-3, TARGET_COVERAGE_SPEED) * direction()
     elif kind < settings.target_coverage + settings.approach_coverage:
-        rho = log_uniform(*APPROACH_COVERAGE_RANGE)
+        rho = log_uniform(*settings.approach_range)
         r = rho * direction()
         aim = APPROACH_AIM_RADIUS * rng.uniform() ** (1 / 3) * direction()
         brake = min(TASK.max_thrust)
@@ -879,8 +890,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--target-coverage", type=float, default=0.0,
                    help="fraction of coverage episodes that start near the docking port, nearly still (0-1)")
     p.add_argument("--approach-coverage", type=float, default=0.0,
-                   help="fraction of coverage episodes that start heading at the chief from 2.5-40 m, as fast as the "
-                        "thrust bound can still stop (0-1; with --target-coverage at most 1)")
+                   help="fraction of coverage episodes that start heading at the chief (--approach-range), as fast "
+                        "as the thrust bound can still stop (0-1; with --target-coverage at most 1)")
+    p.add_argument("--approach-range", type=float, nargs=2, default=APPROACH_COVERAGE_RANGE, metavar=("LO", "HI"),
+                   help="approach coverage starts: distance from the chief's centre (m), log-uniform")
     p.add_argument("--part-frames", type=int, default=PART_FRAMES,
                    help="episodes are recorded in parts of about this many frames: the unit lost on a kill and "
                         "of merge cost (~2 s a part); 1 = one part per episode")
@@ -935,12 +948,13 @@ def parse_args(argv=None) -> argparse.Namespace:
             action_noise_std=tuple(args.action_noise_std), separation_range=tuple(args.separation_range),
             max_initial_rate=args.max_initial_rate, coverage_steps=args.coverage_steps,
             coverage_range=tuple(args.coverage_range), max_initial_speed=args.max_initial_speed,
-            target_coverage=args.target_coverage, approach_coverage=args.approach_coverage, randomize=randomize,
+            target_coverage=args.target_coverage, approach_coverage=args.approach_coverage,
+            approach_range=tuple(args.approach_range), randomize=randomize,
             dart_sigma=args.dart_sigma, expert_keep_out_margin=args.expert_keep_out_margin,
             expert_keep_out_flank_margin=args.expert_keep_out_flank_margin,
             expert_approach_brake=args.expert_approach_brake)
     except ValueError as e:
-        field_ = next((f for f in ("target_coverage", "approach_coverage", "expert_keep_out_flank_margin",
+        field_ = next((f for f in ("target_coverage", "approach_coverage", "approach_range", "expert_keep_out_flank_margin",
                                    "expert_approach_brake") if f in str(e)), "expert_keep_out_margin")
         p.error(f"--{field_.replace('_', '-')}: {e}")
     try:

@@ -235,11 +235,11 @@ def test_a_part_recorded_with_other_settings_is_refused(tmp_path):
     assert stale.is_dir()  # refused, not deleted
     shutil.rmtree(stale)
     assert rec.record(REPO, root, 2, 0, SETTINGS, resume=True) == 2
-    # the key of settings without target or approach coverage, randomisation, DART or an expert option is the one
-    # parts had before those fields existed
+    # the key of settings without target or approach coverage (at its default range), randomisation, DART or an
+    # expert option is the one parts had before those fields existed
     digest = settings_digest({k: v for k, v in asdict(SETTINGS).items()
-                              if k not in ("target_coverage", "approach_coverage", "randomize", "dart_sigma",
-                                           "expert_keep_out_margin", "expert_keep_out_flank_margin",
+                              if k not in ("target_coverage", "approach_coverage", "approach_range", "randomize",
+                                           "dart_sigma", "expert_keep_out_margin", "expert_keep_out_flank_margin",
                                            "expert_approach_brake")})
     assert SETTINGS.digest == digest
     assert all(m["length"] == STEPS and m["settings_digest"] == digest for m in rec.recorded_episodes(root))

@@ -141,6 +141,11 @@ def test_killed_recorder_resumes_from_its_parts(tmp_path):
     (["--approach-coverage", "1.5"], "--approach-coverage: approach_coverage must be in [0, 1], got 1.5"),
     (["--approach-coverage", "0.7", "--target-coverage", "0.4"],
      "target_coverage + approach_coverage must be <= 1 (fractions of the coverage episodes), got 0.4 + 0.7"),
+    (["--approach-range", "5", "3"],
+     "--approach-range: approach_range must satisfy 1.1 < LO <= HI (m from the chief's centre: outside its keep-out "
+     "sphere plus 10 cm), got 5.0 3.0"),
+    (["--approach-range", "1.05", "3"], "approach_range must satisfy 1.1 < LO <= HI"),
+    (["--approach-range", "2", "nan"], "approach_range must satisfy 1.1 < LO <= HI"),
 ])
 def test_bad_arguments_are_clear_errors(argv, match, capsys, tmp_path):
     (tmp_path / "file").write_text("")
@@ -224,6 +229,13 @@ def test_approach_coverage_starts_head_at_the_chief_as_fast_as_it_can_still_stop
         approach_coverage=0.5).digest
     with pytest.raises(ValueError, match=r"approach_coverage must be in \[0, 1\], got -0.1"):
         rec.RecordingSettings(approach_coverage=-0.1)
+    # `approach_range`: every heading start within it (the same draws otherwise); the default keeps the key
+    narrow = rec.RecordingSettings(approach_coverage=1.0, approach_range=(3.0, 8.0))
+    rho_narrow = np.array([np.linalg.norm(rec.coverage_start(np.random.default_rng([k, 2]), narrow)[:3])
+                           for k in range(500)])
+    assert rho_narrow.min() >= 3.0 and rho_narrow.max() <= 8.0 and abs(np.median(rho_narrow) - np.sqrt(24)) < 0.3
+    assert rec.RecordingSettings(approach_range=rec.APPROACH_COVERAGE_RANGE).digest == plain.digest != \
+        rec.RecordingSettings(approach_range=(3.0, 8.0)).digest
     # the fastest start within 5 m: the expert brakes and keeps out of the sphere
     near = rho[heading] < 5.0
     start = s[heading][near][np.argmax(ratio[near])]
