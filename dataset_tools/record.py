@@ -141,7 +141,7 @@ class RecordingSettings:
             raise ValueError(f"target_coverage + approach_coverage must be <= 1 (fractions of the coverage "
                              f"episodes), got {self.target_coverage!r} + {self.approach_coverage!r}")
         lo, hi = self.approach_range
-        clear = self.env_kwargs.get("keep_out_radius", TASK.keep_out_radius) + 0.1
+        clear = self.coverage_clearance
         if not (math.isfinite(lo) and math.isfinite(hi) and clear < lo <= hi):
             raise ValueError(f"approach_range must satisfy {clear:g} < LO <= HI (m from the chief's centre: outside "
                              f"its keep-out sphere plus 10 cm), got {lo!r} {hi!r}")
@@ -163,6 +163,11 @@ class RecordingSettings:
         given = self.expert_options()
         if given and not self.expert.startswith("mpc"):
             raise ValueError(f"expert_{next(iter(given))} is an MPC expert's setting, the expert is {self.expert!r}")
+
+    @property
+    def coverage_clearance(self) -> float:
+        """The closest a coverage start lies to the chief's centre (m): its keep-out sphere plus 10 cm."""
+        return self.env_kwargs.get("keep_out_radius", TASK.keep_out_radius) + 0.1
 
     def expert_options(self) -> dict:
         """The options given for the expert (`MPCConfig` fields: keep_out_margin, keep_out_flank_margin,
@@ -251,7 +256,7 @@ def coverage_start(rng: np.random.Generator, settings: RecordingSettings) -> np.
 
     # no draw when both fractions are 0: the same starts as before they existed
     kind = rng.uniform() if settings.target_coverage or settings.approach_coverage else 1.0
-    clear = settings.env_kwargs.get("keep_out_radius", TASK.keep_out_radius) + 0.1
+    clear = settings.coverage_clearance
     if kind < settings.target_coverage:
         target = np.asarray(settings.env_kwargs.get("target_position", TASK.target_position), dtype=float)
         while np.linalg.norm(r := target + log_uniform(*TARGET_COVERAGE_RANGE) * direction()) < clear:
@@ -483,6 +488,13 @@ def completed_keys(root: Path) -> set[str]:
 
 def recorded_episodes(root: Path) -> list[dict]:
     return read_jsonl(root / EPISODES_FILE)
+
+
+def recorded_frames(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
+    """`columns` of every frame of the LeRobotDataset at `root`, in episode order, as NumPy arrays."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset("local/frames", root=root).hf_dataset.with_format("numpy", columns=list(columns))[:]
 
 
 def _fault_point(name: str) -> None:

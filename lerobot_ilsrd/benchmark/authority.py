@@ -47,7 +47,6 @@ def estimates(root: Path, window: int, at: str) -> tuple[np.ndarray, np.ndarray]
     import gymnasium as gym
     import torch
     from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from ..policies.ilsrd.configuration_ilsrd import ILSRDConfig
     from ..policies.ilsrd.modeling_ilsrd import ILSRDPolicy
@@ -58,7 +57,7 @@ def estimates(root: Path, window: int, at: str) -> tuple[np.ndarray, np.ndarray]
     policy = ILSRDPolicy(config)  # no stats: normalised values are the physical ones
     env = gym.make(GYM_ID).unwrapped
     columns = ("episode_index", "observation.state", "action")
-    frames = LeRobotDataset("local/authority", root=root).hf_dataset.with_format("numpy", columns=list(columns))[:]
+    frames = rec.recorded_frames(root, list(columns))
     episode, states, actions = (frames[c] for c in columns)
     bounds = np.searchsorted(episode, np.arange(episode.max() + 2))  # frames are in episode order
     found, truth = [], []

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset_tools.record import recorded_frames
 from .collisions import braking, closing_speed
 
 BATCH = 512  # frames acted on at once
@@ -26,11 +27,8 @@ SAMPLE = 2000  # frames of the whole dataset for the reference error
 
 def dataset_frames(root: Path) -> tuple[np.ndarray, np.ndarray]:
     """Every frame's observed state (N, 13) and action label (N, 6) of the LeRobotDataset at `root`."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    columns = ["observation.state", "action"]
-    frames = LeRobotDataset("local/braking_fit", root=root).hf_dataset.with_format("numpy", columns=columns)[:]
-    return tuple(np.asarray(frames[c], dtype=np.float64) for c in columns)
+    frames = recorded_frames(root, ["observation.state", "action"])
+    return frames["observation.state"].astype(np.float64), frames["action"].astype(np.float64)
 
 
 def approach_mask(states: np.ndarray, low: float, high: float, min_closing: float) -> np.ndarray:
