@@ -16,6 +16,7 @@ import os
 import sys
 from pathlib import Path
 
+from ..controllers.ensemble import is_ensemble, members
 from ..export import MODEL_FILE, SPEC_FILE
 
 # A pretrained_model folder's (config, weights), or an ilsrd-export folder's (spec, graph).
@@ -48,10 +49,12 @@ def _files_digest(files: list[Path]) -> str:
 def checkpoint_digest(path: str | Path) -> str:
     """A short hash of a `pretrained_model` folder's config, weights and processor state (its
     identity, wherever it is copied), of an `ilsrd-export` folder's controller.json and graph;
-    for a file checkpoint (an RL actor), of the file."""
+    for a file checkpoint (an RL actor), of the file; for an ensemble, of its members' digests."""
     path = Path(path)
     if path.is_file():
         return _files_digest([path])
+    if is_ensemble(path):
+        return settings_digest({"ensemble": [checkpoint_digest(m) for m in members(path)]})
     files = [path / name for name in CHECKPOINT_FILES if (path / name).is_file()]
     if not files:
         raise FileNotFoundError(f"checkpoint {path} has none of {CHECKPOINT_FILES}")

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..export import MODEL_FILE, SPEC_FILE
+from .ensemble import EnsembleController, is_ensemble, members
 
 PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")  # of a pretrained_model folder
 
@@ -34,10 +35,16 @@ class ControllerSpec:
 def checkpoint_type(path: Path) -> str:
     """What a checkpoint declares itself to be: a LeRobot `pretrained_model` folder's config
     "type" (e.g. "ilsrd", "vanilla_bc"); an `ilsrd-export` folder's policy type with "_onnx"
-    ("ilsrd_onnx"); for a stable-baselines3 archive (`.zip`) of `rl`, the algorithm in its
+    ("ilsrd_onnx"); an ensemble folder its members' common type with "_ensemble" ("ilsrd_ensemble");
+    for a stable-baselines3 archive (`.zip`) of `rl`, the algorithm in its
     `ilsrd_meta` ("sac", "d4pg"), or "sac" for any SAC archive without one.
     Raises ValueError for anything else, e.g. a D4PG `.pt` of the former hand-written trainer."""
     path = Path(path)
+    if is_ensemble(path):
+        types = sorted({checkpoint_type(m) for m in members(path)})
+        if len(types) != 1 or types[0].endswith("_ensemble"):
+            raise ValueError(f"{path} is an ensemble of {', '.join(types)}: its members must be one policy type")
+        return f"{types[0]}_ensemble"
     if path.is_dir() and (path / SPEC_FILE).is_file():
         from ..export.controller import read_spec
 
@@ -93,6 +100,10 @@ def check_checkpoint_files(path: Path) -> None:
     (A file checkpoint is one archive, read whole by its loader.)"""
     path = Path(path)
     if not path.is_dir():
+        return
+    if is_ensemble(path):
+        for member in members(path):
+            check_checkpoint_files(member)
         return
     if (path / SPEC_FILE).is_file():
         from ..export.controller import load_session
@@ -155,6 +166,10 @@ def _onnx(env, checkpoint):
     return OnnxController(checkpoint)
 
 
+def _ensemble(env, checkpoint):
+    return EnsembleController([make_controller(controller_for_checkpoint(m), env, m) for m in members(checkpoint)])
+
+
 def _rl(env, checkpoint):
     from ..rl import load_controller
 
@@ -171,6 +186,7 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "ram": ControllerSpec(_ram, "Ram (aimed at the chief)"),
     "bc": ControllerSpec(_lerobot_policy, "Vanilla BC", "vanilla_bc"),
     "ilsrd": ControllerSpec(_lerobot_policy, "IL-SRD", "ilsrd"),
+    "ilsrd_ensemble": ControllerSpec(_ensemble, "IL-SRD (ensemble)", "ilsrd_ensemble"),
     "ilsrd_onnx": ControllerSpec(_onnx, "IL-SRD (ONNX)", "ilsrd_onnx"),
     "bc_onnx": ControllerSpec(_onnx, "Vanilla BC (ONNX)", "vanilla_bc_onnx"),
     "sac": ControllerSpec(_rl, "SAC", "sac"),
