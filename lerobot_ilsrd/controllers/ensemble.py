@@ -1,7 +1,8 @@
 """Several trained policies flown as one controller: each member acts on the same observation
 with its own temporal aggregation and clip, and the command is the mean of theirs (so it stays
-within the actuator limits). Members trained from different seeds err on different starts; the
-mean is how their errors are averaged out at run time.
+within the actuator limits). Runs trained from different seeds collide on different starts;
+whether their mean collides less is measured in the README ("Two students flown as one": on
+the demo's recipe it did not).
 
 An ensemble checkpoint is a folder holding `ENSEMBLE_FILE` and one folder per member, copies of
 their `pretrained_model` folders, so it is one self-contained path for `--checkpoint` (and for
