@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-ENSEMBLE_FILE = "ensemble.json"  # {"members": [member folder names, relative to the ensemble folder]}
+ENSEMBLE_FILE = "ensemble.json"  # {"members": [member folder names inside it], "sources": [where each was copied from]}
 
 
 def is_ensemble(path: Path) -> bool:
@@ -73,14 +73,9 @@ def write_ensemble(out: Path, checkpoints: list[Path]) -> Path:
         raise ValueError(f"an ensemble needs at least 2 checkpoints, got {len(checkpoints)}")
     if out.exists():
         raise ValueError(f"output {out} exists already: give a new folder")
-    types = []
     for c in checkpoints:
         if not c.is_dir() or is_ensemble(c):
             raise ValueError(f"checkpoint {c} is not a pretrained_model folder")
-        types.append(checkpoint_type(c))
-        check_checkpoint_files(c)
-    if len(set(types)) != 1:
-        raise ValueError(f"the checkpoints are of different policy types {types}: an ensemble takes one type")
     scratch = out.with_name(out.name + ".partial")  # no half-written ensemble under `out`
     shutil.rmtree(scratch, ignore_errors=True)
     scratch.mkdir(parents=True)
@@ -89,6 +84,13 @@ def write_ensemble(out: Path, checkpoints: list[Path]) -> Path:
         shutil.copytree(c, scratch / name)
     (scratch / ENSEMBLE_FILE).write_text(json.dumps({"members": names, "sources": [str(c) for c in checkpoints]},
                                                     indent=1))
+    try:  # the registry's own checks of an ensemble: one policy type, every member's files
+        checkpoint_type(scratch)
+        check_checkpoint_files(scratch)
+    except ValueError as e:
+        shutil.rmtree(scratch)
+        raise ValueError(f"the checkpoints {', '.join(map(str, checkpoints))} make no ensemble "
+                         f"(member_i is the i-th of them): {e}") from None
     scratch.rename(out)
     return out
 
