@@ -54,6 +54,14 @@ def closing_speed(states: np.ndarray) -> np.ndarray:
     return -(r * states[:, 3:6]).sum(axis=1) / np.linalg.norm(r, axis=1)
 
 
+def stopping_deceleration(states: np.ndarray, keep_out_radius: float = TASK.keep_out_radius) -> np.ndarray:
+    """max(c, 0)²/(2·g) (N/kg), per state (T, 13): the constant deceleration along r̂ that stops the
+    closing speed c (`closing_speed`) within the gap g = ‖r‖ − R to the chief's keep-out sphere
+    (g floored at 1 mm); the physical counterpart of the policy's `keep_out_features`."""
+    gap = np.maximum(np.linalg.norm(states[:, :3], axis=1) - keep_out_radius, 1e-3)
+    return np.maximum(closing_speed(states), 0.0) ** 2 / (2.0 * gap)
+
+
 def peak_braking(states: np.ndarray, actions: np.ndarray) -> float | None:
     """The largest `braking` of an episode's actions (T, 6) over its steps within `CLOSING_RANGE`
     of the chief's centre while closing on it (states (T+1, 13)); None if there are none."""

@@ -4,7 +4,8 @@ Each round: roll the current policy out in `SpacecraftDocking-v0`; from every
 ``--label-every``-th visited state let the expert continue for ``--segment-steps`` steps and
 append those segments (the expert's own labels) to the dataset with the recorder (with
 ``--near-port RADIUS STEPS``, also every STEPS-th state of an approach's last RADIUS metres before
-it docks); fine-tune the policy on the grown dataset with `lerobot-train --policy.path=...`;
+it docks; with ``--near-chief BRAKING STEPS``, every STEPS-th state from which stopping short of
+the chief's keep-out sphere takes more than BRAKING N/kg); fine-tune the policy on the grown dataset with `lerobot-train --policy.path=...`;
 measure the docking rate on held-out seeds. The expert is an MPC, so it can be asked anywhere the learner goes.
 
 Resumable round by round: ``<output-dir>/dagger.json`` holds the settings and every finished
@@ -47,7 +48,7 @@ from .. import parallel
 from ..controllers.registry import check_checkpoint_files
 from ..dataset_tools import seeds as seed_ranges
 from ..dataset_tools.provenance import checkpoint_digest, settings_digest, write_atomic
-from ..envs.task import EPISODE_STEPS
+from ..envs.task import EPISODE_STEPS, TASK
 from ..lerobot_cli import FINAL_CHECKPOINT, lerobot_train, offline_env
 from ..output_dir import create_output_dir
 
@@ -57,7 +58,7 @@ ROUND_SEED_STRIDE = 1000  # round r rolls the policy out from seeds seed + 1000�
 # backend; the dataset is judged by `dataset_location`).
 RESUME_FLAGS = ("repo_id", "policy_path", "rollouts", "rollout_steps", "label_every", "segment_steps",
                 "train_steps", "batch_size", "eval_episodes", "eval_seed", "eval_steps", "seed", "device", "decay_lr",
-                "expert", "randomize", "dart_sigma", "near_port")
+                "expert", "randomize", "dart_sigma", "near_port", "near_chief")
 
 
 def final_checkpoint(output_dir: Path) -> Path:
@@ -102,24 +103,36 @@ def lead_in_steps(checkpoint: Path) -> int:
     return int(config.get("history_steps", 0)) if config.get("history_encoding", "steps") == "steps" else 0
 
 
-def labelled_steps(traj, port: np.ndarray, every: int, near_port: tuple[float, int] | None = None) -> list[int]:
-    """The steps of a rollout `traj` whose states the expert labels: every `every`-th, and with
+def labelled_steps(traj, port: np.ndarray, every: int, near_port: tuple[float, int] | None = None,
+                   near_chief: tuple[float, int] | None = None, keep_out_radius: float = TASK.keep_out_radius
+                   ) -> list[int]:
+    """The steps of a rollout `traj` whose states the expert labels: every `every`-th; with
     `near_port` (radius m, steps) every `steps`-th while the deputy is within the radius of the
-    port and not yet docked, where a learner arriving too fast has seconds left to brake; the
-    terminal state of a crash or divergence is left out."""
+    port, where a learner arriving too fast has seconds left to brake; with `near_chief` (braking
+    N/kg, steps) every `steps`-th from which stopping short of the keep-out sphere takes more than
+    that braking (`stopping_deceleration`): the rare fast approaches a learner collides from, which
+    rollouts labelled every k-th step almost never reach. Both only until docked; the terminal
+    state of a crash or divergence is left out."""
+    from ..benchmark.collisions import stopping_deceleration
+
     steps = set(range(0, len(traj.states), every))
+    arrived = len(traj.states) if traj.docked_step is None else traj.docked_step
     if near_port is not None:
         radius, near_every = near_port
-        arrived = len(traj.states) if traj.docked_step is None else traj.docked_step
         near = np.linalg.norm(traj.states[:arrived, :3] - port, axis=1) < radius
         steps.update(t for t in np.flatnonzero(near).tolist() if t % near_every == 0)
+    if near_chief is not None:
+        braking, near_every = near_chief
+        fast = stopping_deceleration(traj.states[:arrived], keep_out_radius) > braking
+        steps.update(t for t in np.flatnonzero(fast).tolist() if t % near_every == 0)
     if traj.status in ("crashed", "diverged"):
         steps.discard(len(traj.states) - 1)
     return sorted(steps)
 
 
 def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int, every: int, lead_in: int = 0,
-                   near_port: tuple[float, int] | None = None) -> list[Visit]:
+                   near_port: tuple[float, int] | None = None,
+                   near_chief: tuple[float, int] | None = None) -> list[Visit]:
     """The states `labelled_steps` picks along policy rollouts from `seeds`, all stepped together as
     lerobot-eval's vector envs, each with the `lead_in` steps before it."""
     from ..envs.rollout import rollout_batch
@@ -132,7 +145,8 @@ def visited_states(checkpoint: Path, settings, seeds: list[int], steps: int, eve
         out.extend(Visit(seed, t, traj.states[t], env.unwrapped.plant,
                          tuple((tuple(traj.observations[i].tolist()), float(traj.rewards[i]))
                                for i in range(max(0, t - lead_in), t)))
-                   for t in labelled_steps(traj, env.unwrapped.target_position, every, near_port))
+                   for t in labelled_steps(traj, env.unwrapped.target_position, every, near_port, near_chief,
+                                           env.unwrapped.keep_out_radius))
     return out
 
 
@@ -144,11 +158,12 @@ def segment_jobs(visits: list[Visit], round_: int, policy_digest: str, args, lab
     the round, the rollout seed and the step."""
     from ..dataset_tools.record import EpisodeJob
 
-    near_port = getattr(args, "near_port", None)
+    near_port, near_chief = getattr(args, "near_port", None), getattr(args, "near_chief", None)
     shape = settings_digest({"rollout_steps": args.rollout_steps, "label_every": args.label_every,
                              "segment_steps": args.segment_steps, **({"labelling": labelling} if labelling else {}),
                              **({"lead_in": lead_in} if lead_in else {}),
-                             **({"near_port": near_port} if near_port else {})})[:6]
+                             **({"near_port": near_port} if near_port else {}),
+                             **({"near_chief": near_chief} if near_chief else {})})[:6]
     return [EpisodeJob(f"dagger-r{round_:02d}-p{policy_digest[:8]}-{shape}-s{v.seed}-t{v.step:05d}",
                        seed=int(np.random.SeedSequence([v.seed, v.step]).generate_state(1)[0]),
                        initial_state=tuple(v.state.tolist()), steps=args.segment_steps, plant=v.plant,
@@ -201,7 +216,7 @@ def train_round(r: int, checkpoint: Path, digest: str, settings, args, labelling
     seeds = [args.seed + ROUND_SEED_STRIDE * r + i for i in range(args.rollouts)]
     k = lead_in_steps(checkpoint)
     jobs = segment_jobs(visited_states(checkpoint, settings, seeds, args.rollout_steps, args.label_every, k,
-                                       args.near_port), r, digest, args, labelling, k)
+                                       args.near_port, args.near_chief), r, digest, args, labelling, k)
     new = len({j.key for j in jobs} - rec.completed_keys(args.dataset_root))
     n = rec.run_jobs(args.repo_id, args.dataset_root, jobs, settings, args.workers,
                      max(1, len(jobs) // (2 * args.workers)), args.backend, args.ray_address)
@@ -307,6 +322,10 @@ def main(argv=None) -> None:
     p.add_argument("--near-port", type=float, nargs=2, default=None, metavar=("RADIUS", "STEPS"),
                    help="also label every STEPS-th state while the rollout is within RADIUS m of the docking port "
                         "and not yet docked (the last metres, where a learner arriving too fast must brake)")
+    p.add_argument("--near-chief", type=float, nargs=2, default=None, metavar=("BRAKING", "STEPS"),
+                   help="also label every STEPS-th state from which stopping short of the chief's keep-out sphere "
+                        "takes more than BRAKING N/kg (closing speed² / 2·gap), until docked: the fast approaches "
+                        "a learner collides from")
     p.add_argument("--train-steps", type=int, default=4000)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--eval-episodes", type=int, default=0, help="held-out episodes scored after each round")
@@ -356,6 +375,13 @@ def main(argv=None) -> None:
         if not (every >= 1 and every == int(every)):
             p.error(f"--near-port STEPS must be an integer >= 1, got {every}")
         args.near_port = [radius, int(every)]
+    if args.near_chief is not None:
+        braking, every = args.near_chief
+        if not (math.isfinite(braking) and braking > 0):
+            p.error(f"--near-chief BRAKING must be finite and > 0 (N/kg), got {braking}")
+        if not (every >= 1 and every == int(every)):
+            p.error(f"--near-chief STEPS must be an integer >= 1, got {every}")
+        args.near_chief = [braking, int(every)]
     if args.rollouts > ROUND_SEED_STRIDE:
         p.error(f"--rollouts must be <= {ROUND_SEED_STRIDE} (round r rolls out seeds seed+{ROUND_SEED_STRIDE}·r+i), "
                 f"got {args.rollouts}")
