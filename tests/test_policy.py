@@ -42,6 +42,20 @@ def batch_for(cfg, b=16, seed=0):
     return out
 
 
+def test_effort_weight_scales_each_sample_by_its_chunks_mean_command():
+    torch.manual_seed(0)
+    plain = ILSRDPolicy(config(use_vae=False, dropout=0.0), dataset_stats=STATS)
+    weighted = ILSRDPolicy(config(use_vae=False, dropout=0.0, effort_weight=2.0), dataset_stats=STATS)
+    weighted.load_state_dict(plain.state_dict())
+    batch = batch_for(plain.config)
+    # Oracle from the stats and the actuator limits: the mean |a|/limit over the valid chunk steps.
+    physical = batch["action"] * torch.tensor(STATS["action"]["std"]) + torch.tensor(STATS["action"]["mean"])
+    limit = torch.tensor(plain.config.action_high)
+    effort = (physical.abs() / limit).mean(-1)[:, ~batch["action_is_pad"][0]].mean(1)
+    ratio = weighted.forward(batch, reduction="none")[0] / plain.forward(batch, reduction="none")[0]
+    torch.testing.assert_close(ratio, (1.0 + 2.0 * effort).float(), rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("prediction", ["action", "state"])
 def test_a_few_dozen_steps_reduce_the_loss(prediction):
     torch.manual_seed(0)
