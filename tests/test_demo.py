@@ -8,10 +8,12 @@ import subprocess
 import sys
 
 from conftest import ENV
+from lerobot_ilsrd.workflows.dagger import final_checkpoint
 
 TINY = ["--recipe", "nominal", "--expert", "pd", "--randomize", "mild", "--dart-sigma", "0.05", "--aggregation-coeff", "-0.3", "--keep-out-features", "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
         "--coverage-steps", "10", "--ilsrd-steps", "2", "--bc-steps", "2", "--batch-size", "4", "--dagger-rounds", "1",
         "--dagger-rollouts", "1", "--label-every", "15", "--segment-steps", "5", "--dagger-train-steps", "2",
+        "--near-chief-rounds", "1", "--near-chief-rollouts", "2", "--near-chief-label-every", "15",
         "--validation-episodes", "1", "--test-episodes", "1", "--workers", "1", "--num-workers", "0"]
 
 
@@ -28,7 +30,8 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
     summary = (tmp_path / "seeds" / "summary.md").read_text()
     assert "| 1000 | " in summary and "of 1 [" in summary
     stages = json.loads((out / "stages.json").read_text())["done"]
-    assert list(stages) == ["record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval", "benchmark"]
+    assert list(stages) == ["record", "train_ilsrd", "train_vanilla_bc", "dagger", "dagger_near_chief", "lerobot_eval",
+                            "benchmark"]
     report = (out / "report.md").read_text()
     assert "lerobot-eval" in report and "| **total** |" in report and "| IL-SRD |" in report and "| MPC |" in report
     assert "docked at the end" in report and "300000–300000" in report
@@ -36,18 +39,22 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
     assert [r["round"] for r in rounds] == [0, 1] and (out / "benchmark" / "fig_heldout.png").is_file()
     assert all(r["collisions"] in (0, 1) for r in rounds)  # DAgger's score counts collisions, on the recording's plants
     assert "plants drawn from the recording ranges" in report and "| collisions with the chief |" in report
+    near = json.loads((out / "dagger_near_chief" / "dagger.json").read_text())
+    assert near["settings"]["near_chief"] == [0.08, 5] and near["settings"]["seed"] == 570_000
+    assert near["policy_path"] == str(final_checkpoint(out / "dagger"))  # it goes on from the first rounds
+    assert "| near-chief 1 | " in report and summary.count(" → ") == 2  # rounds 0, 1 and near-chief 1 scored
     assert json.loads((out / "lerobot_eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
     recording = json.loads((out / "dataset" / "meta" / "ilsrd_recording.json").read_text())  # the robust flags arrived
     assert recording["randomize"] and recording["dart_sigma"] == 0.05
     validation = [json.loads(line) for line in (out / "dagger" / "validation" / "episodes.jsonl").read_text().splitlines()]
     assert validation and all(r["env_kwargs"] == {"randomize": recording["randomize"]} for r in validation)
-    from lerobot_ilsrd.workflows.dagger import final_checkpoint
-    for model in (out / "train_ilsrd" / "checkpoints" / "last" / "pretrained_model", final_checkpoint(out / "dagger")):
+    for model in (out / "train_ilsrd" / "checkpoints" / "last" / "pretrained_model",
+                  final_checkpoint(out / "dagger_near_chief")):
         config = json.loads((model / "config.json").read_text())  # κ and the features: trained, DAgger, tested
         assert config["aggregation_coeff"] == -0.3 and config["keep_out_features"] is True
 
     again = demo(out)  # finished stages are skipped
-    assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 6
+    assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 7
     other = demo(out, "--seed", "7")
     assert other.returncode != 0 and "--seed (1000 there, 7 now)" in other.stderr
 
@@ -65,14 +72,32 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
     assert (robust.expert_keep_out_margin, robust.expert_keep_out_flank_margin) == (0.3, 1.0)
     assert robust.aggregation_coeff == -0.5 and run_settings(robust)["aggregation_coeff"] == -0.5
     assert robust.keep_out_features is False and "keep_out_features" not in run_settings(robust)  # resumes older runs
+    assert robust.near_chief_rounds == 2 and run_settings(robust)["near_chief"] == [0.08, 5]
     assert parse_args(["--keep-out-features"]).keep_out_features is True
     assert parse_args(["--expert-keep-out-flank-margin", "0.6"]).expert_keep_out_flank_margin == 0.6  # a flag wins
     line = (Path(__file__).parents[1] / "Makefile").read_text().split("\ndemo-nominal:", 1)[1].split("\n\n", 1)[0]
     nominal = parse_args(shlex.split(line.split("lerobot_ilsrd.workflows.demo", 1)[1]))
     assert {k: getattr(nominal, k) for k in RECIPES["nominal"]} == {
         "expert": "mpc", "randomize": None, "dart_sigma": 0.0, "expert_keep_out_margin": None,
-        "expert_keep_out_flank_margin": None, "aggregation_coeff": None, "keep_out_features": False}
+        "expert_keep_out_flank_margin": None, "aggregation_coeff": None, "keep_out_features": False,
+        "near_chief_rounds": 0}
     assert not set(run_settings(nominal)) & {"recipe", "randomize", "dart_sigma", "expert_keep_out_margin",
-                                              "expert_keep_out_flank_margin", "aggregation_coeff", "keep_out_features"} \
+                                              "expert_keep_out_flank_margin", "aggregation_coeff", "keep_out_features",
+                                              "near_chief_rounds", "near_chief_rollouts", "near_chief"} \
         and run_settings(nominal)["expert"] == "mpc"
     assert run_settings(robust)["expert_keep_out_flank_margin"] == 1.0
+
+
+def test_bad_near_chief_settings_are_refused_naming_them(capsys):
+    import pytest
+
+    from lerobot_ilsrd.workflows.demo import parse_args
+
+    for argv, match in ((["--near-chief", "0", "5"], "--near-chief needs BRAKING > 0 (N/kg) and an integer STEPS >= 1, "
+                                                      "got 0 5"),
+                        (["--near-chief-rounds", "-1"], "--near-chief-rounds must be >= 0, got -1"),
+                        (["--dagger-rounds", "70"], "reach rollout seed 570020, into the near-chief rounds' (from 570000)")):
+        with pytest.raises(SystemExit):
+            parse_args(argv)
+        assert match in capsys.readouterr().err
+    assert parse_args(["--dagger-rounds", "70", "--near-chief-rounds", "0"]).dagger_rounds == 70  # no near-chief rounds

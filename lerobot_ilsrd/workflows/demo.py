@@ -4,7 +4,9 @@
    coverage episodes (LeRobotDataset v3);
 2. train: `ilsrd` (preset ``ilsrd_cpu``) and the Vanilla BC baseline (``vanilla_bc_cpu``) with
    `lerobot-train` on those demonstrations;
-3. dagger: expert-in-the-loop rounds with `ilsrd-dagger` (scored on validation seeds);
+3. dagger: expert-in-the-loop rounds with `ilsrd-dagger` (scored on validation seeds), then
+   (``--near-chief-rounds``) rounds that also label the learner's fast approaches on the chief
+   (`ilsrd-dagger --near-chief`, many more rollouts);
 4. lerobot-eval: the final `ilsrd` checkpoint, `--env.type=spacecraft_docking` on test seeds,
    success read at the final state (``--env.success_at_end=true``);
 5. benchmark: MPC, PID, Vanilla BC and IL-SRD with `ilsrd-benchmark` on the same test seeds;
@@ -15,7 +17,8 @@
 ``robust`` (the default since 2026-12-21, chosen on validation seeds) records and labels on
 per-episode randomised plants (`wide`), with the MPC planning on each episode's true plant 0.3 m
 beyond the keep-out sphere near the port's axis and 1.0 m beyond it on the chief's flank, no
-DART, and trains `ilsrd` with κ = −0.5 (the newest chunks weigh most; since 2026-12-22);
+DART, and trains `ilsrd` with κ = −0.5 (the newest chunks weigh most; since 2026-12-22); after its
+three DAgger rounds, two near-chief rounds (since 2026-12-24);
 DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
 benchmark) the nominal one. ``nominal`` (`make demo-nominal`, the demo's recipe until then) is
 the paper's setting: the MPC on the nominal plant with its own 0.1 m margin.
@@ -53,16 +56,21 @@ from .dagger import final_checkpoint
 
 REPO_ID = "local/spacecraft_docking_demo"
 STAGES_FILE = "stages.json"
-STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "lerobot_eval", "benchmark")
+STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "dagger_near_chief", "lerobot_eval", "benchmark")
+# The near-chief rounds' rollouts start here in the dagger range, clear of the first DAgger stage's
+# (seed + 1000·r + i for its rounds r), which parse_args checks.
+NEAR_CHIEF_SEED = seeds.first("dagger") + 70_000
 # The expert, plants and κ of each recipe (None: the recorder's, or the preset's, own default).
 RECIPES = {
     "robust": {"expert": "mpc_privileged", "randomize": ["wide"], "dart_sigma": 0.0,
                "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0, "aggregation_coeff": -0.5,
-               "keep_out_features": False},
+               "keep_out_features": False, "near_chief_rounds": 2},
     "nominal": {"expert": "mpc", "randomize": None, "dart_sigma": 0.0,
                 "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None, "aggregation_coeff": None,
-                "keep_out_features": False},
+                "keep_out_features": False, "near_chief_rounds": 0},
 }
+# The near-chief rounds' settings, dropped from a run's settings without them (runs from before).
+NEAR_CHIEF_SETTINGS = ("near_chief_rounds", "near_chief_rollouts", "near_chief", "near_chief_label_every")
 UNSET = object()  # a recipe's flag not given on the command line
 
 
@@ -126,7 +134,10 @@ def train_command(preset: str, steps: int, dataset: Path, out: Path, args, polic
 
 
 def write_report(out: Path, args, stages: Stages) -> str:
-    dagger = json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]
+    dagger = [(str(r["round"]), r) for r in json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]]
+    if args.near_chief_rounds:
+        dagger += [(f"near-chief {r['round']}", r) for r in
+                   json.loads((out / "dagger_near_chief" / "dagger.json").read_text())["rounds"] if r["round"] > 0]
     ev = json.loads((out / "lerobot_eval" / "eval_info.json").read_text())["overall"]
     n_eval = int(ev["n_episodes"])
     k_eval = round(ev["pc_success"] / 100 * n_eval)
@@ -158,9 +169,9 @@ def write_report(out: Path, args, stages: Stages) -> str:
               f"{'plants drawn from the recording ranges' if args.randomize else 'nominal plant'})", "",
               "| round | expert segments | docked | collisions with the chief | mean terminal position error (m) |",
               "|---|---|---|---|---|"]
-    lines += [f"| {r['round']} | {r.get('segments', '—')} | {r['success_rate']:.0%} | "
+    lines += [f"| {name} | {r.get('segments', '—')} | {r['success_rate']:.0%} | "
               f"{r.get('collisions', '—')}/{args.validation_episodes} | {r['ttp']:.3f} |"
-              for r in dagger if "success_rate" in r]
+              for name, r in dagger if "success_rate" in r]
     body = (out / "benchmark" / "report.md").read_text().replace("](fig_", "](benchmark/fig_")
     lines += ["", "## Benchmark (test seeds)", "", body.split("\n", 1)[1].strip()]
     text = "\n".join(lines) + "\n"
@@ -173,7 +184,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
     p.add_argument("--recipe", choices=RECIPES, default="robust",
-                   help="the expert, plants, κ and the keep-out features (the seven flags below, each overriding it when given)")
+                   help="the expert, plants, κ, the keep-out features and the near-chief rounds (the eight flags below, "
+                        "each overriding it when given)")
     p.add_argument("--expert", choices=EXPERTS, default=UNSET, help="the labeller, recording and DAgger (ilsrd-record)")
     p.add_argument("--randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
                    help="record and roll out DAgger on per-episode plants drawn from these ranges (ilsrd-record)")
@@ -191,6 +203,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--keep-out-features", action=argparse.BooleanOptionalAction, default=UNSET,
                    help="ilsrd's state embedding sees the gap to the chief's keep-out sphere, the closing speed and "
                         "the deceleration that stops at it (lerobot-train --policy.keep_out_features)")
+    p.add_argument("--near-chief-rounds", type=int, default=UNSET, metavar="N",
+                   help="DAgger rounds after the first ones that also label every STEPS-th state from which stopping "
+                        "short of the chief's keep-out sphere takes more than BRAKING N/kg (ilsrd-dagger --near-chief); "
+                        "0: none")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -207,6 +223,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--dagger-train-steps", type=int, default=1500)
     p.add_argument("--dagger-decay-lr", type=float, default=1e-5,
                    help="DAgger fine-tunes decay the learning rate along a cosine to this (ilsrd-dagger --decay-lr)")
+    p.add_argument("--near-chief-rollouts", type=int, default=200,
+                   help="policy rollouts per near-chief round: fast approaches are rare, so many more than --dagger-rollouts")
+    p.add_argument("--near-chief-label-every", type=int, default=500,
+                   help="the near-chief rounds' every-k-th label (--label-every), sparse over their many rollouts")
+    p.add_argument("--near-chief", type=float, nargs=2, default=[0.08, 5], metavar=("BRAKING", "STEPS"),
+                   help="the near-chief rounds' extra labels (ilsrd-dagger --near-chief)")
     p.add_argument("--validation-episodes", type=int, default=20, help="DAgger's per-round score")
     p.add_argument("--test-episodes", type=int, default=20)
     p.add_argument("--test-seed", type=int, default=seeds.first("test"))
@@ -219,11 +241,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         if getattr(args, name) is UNSET:
             setattr(args, name, value)
     for name in ("episode_steps", "coverage_steps", "ilsrd_steps", "bc_steps", "dagger_rounds", "dagger_rollouts",
-                 "label_every",
+                 "label_every", "near_chief_rollouts", "near_chief_label_every",
                  "segment_steps", "dagger_train_steps", "validation_episodes", "test_episodes", "workers"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("seed", "episodes", "coverage_episodes", "num_workers"):
+    for name in ("seed", "episodes", "coverage_episodes", "num_workers", "near_chief_rounds"):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0 <= args.target_coverage <= 1:  # also refuses nan
@@ -234,6 +256,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--aggregation-coeff must be a finite number, got {args.aggregation_coeff}")
     if not (math.isfinite(args.dagger_decay_lr) and args.dagger_decay_lr >= 0):
         p.error(f"--dagger-decay-lr must be finite and >= 0, got {args.dagger_decay_lr}")
+    braking, every = args.near_chief
+    if not (math.isfinite(braking) and braking > 0 and every >= 1 and every == int(every)):
+        p.error(f"--near-chief needs BRAKING > 0 (N/kg) and an integer STEPS >= 1, got {braking:g} {every:g}")
+    args.near_chief = [braking, int(every)]
+    first_rollouts = seeds.first("dagger") + 1000 * args.dagger_rounds + args.dagger_rollouts
+    if args.near_chief_rounds and first_rollouts > NEAR_CHIEF_SEED:
+        p.error(f"--dagger-rounds {args.dagger_rounds} with --dagger-rollouts {args.dagger_rollouts} reach rollout seed "
+                f"{first_rollouts}, into the near-chief rounds' (from {NEAR_CHIEF_SEED}); use fewer")
     if args.batch_size is not None and args.batch_size < 1:
         p.error(f"--batch-size must be >= 1, got {args.batch_size}")
     try:
@@ -249,8 +279,11 @@ def run_settings(args: argparse.Namespace) -> dict:
     recipe's values left out, as runs from before these flags (and recipes) wrote them."""
     settings = {k: v for k, v in vars(args).items() if k not in ("output_dir", "recipe")}
     for name, value in RECIPES["nominal"].items():
-        if name != "expert" and settings[name] == value:
+        if name != "expert" and name in settings and settings[name] == value:
             del settings[name]
+    if not args.near_chief_rounds:
+        for name in NEAR_CHIEF_SETTINGS:
+            settings.pop(name, None)
     return settings
 
 
@@ -287,7 +320,19 @@ def main(argv=None) -> None:
         "--batch-size", args.batch_size or 64, "--eval-episodes", args.validation_episodes, "--eval-steps", steps,
         "--decay-lr", args.dagger_decay_lr, "--expert", args.expert, *robust,
         "--workers", args.workers, "--num-workers", args.num_workers))
-    ilsrd, bc = final_checkpoint(out / "dagger"), out / "train_vanilla_bc" / FINAL_CHECKPOINT
+    ilsrd = final_checkpoint(out / "dagger")
+    if args.near_chief_rounds:
+        stages.run("dagger_near_chief", command(
+            "ilsrd-dagger", "--dataset-root", dataset, "--repo-id", REPO_ID, "--policy-path", ilsrd,
+            "--output-dir", out / "dagger_near_chief", "--rounds", args.near_chief_rounds,
+            "--rollouts", args.near_chief_rollouts, "--rollout-steps", steps, "--label-every", args.near_chief_label_every,
+            "--near-chief", *args.near_chief, "--segment-steps", args.segment_steps,
+            "--train-steps", args.dagger_train_steps, "--batch-size", args.batch_size or 64,
+            "--eval-episodes", args.validation_episodes, "--eval-steps", steps, "--decay-lr", args.dagger_decay_lr,
+            "--seed", NEAR_CHIEF_SEED, "--expert", args.expert, *robust,
+            "--workers", args.workers, "--num-workers", args.num_workers))
+        ilsrd = final_checkpoint(out / "dagger_near_chief")
+    bc = out / "train_vanilla_bc" / FINAL_CHECKPOINT
     stages.run("lerobot_eval", command(
         "lerobot-eval", f"--policy.path={ilsrd}", "--env.type=spacecraft_docking", f"--env.episode_length={steps}",
         "--env.success_at_end=true", f"--eval.n_episodes={args.test_episodes}",
