@@ -60,8 +60,9 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
 
 
 def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_setting():
-    """`make demo`'s default is the robust recipe; the Makefile's `demo-nominal` line parses as the
-    nominal one, whose settings are those of runs before recipes (so they resume)."""
+    """`make demo`'s default is the robust recipe, `make demo-robust` adds the near-chief rounds; the
+    Makefile's `demo-nominal` line parses as the nominal one, whose settings are those of runs
+    before recipes (so they resume)."""
     import shlex
     from pathlib import Path
 
@@ -72,7 +73,11 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
     assert (robust.expert_keep_out_margin, robust.expert_keep_out_flank_margin) == (0.3, 1.0)
     assert robust.aggregation_coeff == -0.5 and run_settings(robust)["aggregation_coeff"] == -0.5
     assert robust.keep_out_features is False and "keep_out_features" not in run_settings(robust)  # resumes older runs
-    assert robust.near_chief_rounds == 2 and run_settings(robust)["near_chief"] == [0.08, 5]
+    assert robust.near_chief_rounds == 0 and "near_chief" not in run_settings(robust)  # resumes older runs
+    line = (Path(__file__).parents[1] / "Makefile").read_text().split("\ndemo-robust:", 1)[1].split("\n\n", 1)[0]
+    full = parse_args(shlex.split(line.split("lerobot_ilsrd.workflows.demo", 1)[1]))
+    assert (full.recipe, full.near_chief_rounds, full.near_chief) == ("robust", 2, [0.08, 5])
+    assert run_settings(full)["near_chief_rounds"] == 2 and str(full.output_dir).endswith("outputs/demo-robust")
     assert parse_args(["--keep-out-features"]).keep_out_features is True
     assert parse_args(["--expert-keep-out-flank-margin", "0.6"]).expert_keep_out_flank_margin == 0.6  # a flag wins
     line = (Path(__file__).parents[1] / "Makefile").read_text().split("\ndemo-nominal:", 1)[1].split("\n\n", 1)[0]
@@ -96,8 +101,9 @@ def test_bad_near_chief_settings_are_refused_naming_them(capsys):
     for argv, match in ((["--near-chief", "0", "5"], "--near-chief needs BRAKING > 0 (N/kg) and an integer STEPS >= 1, "
                                                       "got 0 5"),
                         (["--near-chief-rounds", "-1"], "--near-chief-rounds must be >= 0, got -1"),
-                        (["--dagger-rounds", "70"], "reach rollout seed 570020, into the near-chief rounds' (from 570000)")):
+                        (["--dagger-rounds", "70", "--near-chief-rounds", "1"],
+                         "reach rollout seed 570020, into the near-chief rounds' (from 570000)")):
         with pytest.raises(SystemExit):
             parse_args(argv)
         assert match in capsys.readouterr().err
-    assert parse_args(["--dagger-rounds", "70", "--near-chief-rounds", "0"]).dagger_rounds == 70  # no near-chief rounds
+    assert parse_args(["--dagger-rounds", "70"]).dagger_rounds == 70  # no near-chief rounds (the default)

@@ -17,8 +17,9 @@
 ``robust`` (the default since 2026-12-21, chosen on validation seeds) records and labels on
 per-episode randomised plants (`wide`), with the MPC planning on each episode's true plant 0.3 m
 beyond the keep-out sphere near the port's axis and 1.0 m beyond it on the chief's flank, no
-DART, and trains `ilsrd` with κ = −0.5 (the newest chunks weigh most; since 2026-12-22); after its
-three DAgger rounds, two near-chief rounds (since 2026-12-24);
+DART, and trains `ilsrd` with κ = −0.5 (the newest chunks weigh most; since 2026-12-22);
+``--near-chief-rounds 2`` (`make demo-robust`) adds two near-chief rounds after its three DAgger
+rounds (chosen on validation seeds on 2026-12-23; over this demo's 30-minute budget, so not its default);
 DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
 benchmark) the nominal one. ``nominal`` (`make demo-nominal`, the demo's recipe until then) is
 the paper's setting: the MPC on the nominal plant with its own 0.1 m margin.
@@ -64,7 +65,7 @@ NEAR_CHIEF_SEED = seeds.first("dagger") + 70_000
 RECIPES = {
     "robust": {"expert": "mpc_privileged", "randomize": ["wide"], "dart_sigma": 0.0,
                "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0, "aggregation_coeff": -0.5,
-               "keep_out_features": False, "near_chief_rounds": 2},
+               "keep_out_features": False, "near_chief_rounds": 0},
     "nominal": {"expert": "mpc", "randomize": None, "dart_sigma": 0.0,
                 "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None, "aggregation_coeff": None,
                 "keep_out_features": False, "near_chief_rounds": 0},
@@ -206,7 +207,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--near-chief-rounds", type=int, default=UNSET, metavar="N",
                    help="DAgger rounds after the first ones that also label every STEPS-th state from which stopping "
                         "short of the chief's keep-out sphere takes more than BRAKING N/kg (ilsrd-dagger --near-chief); "
-                        "0: none")
+                        "0: none (make demo-robust: 2)")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
