@@ -170,8 +170,8 @@ def test_dagger_labels_through_the_chosen_backend(monkeypatch, tmp_path):
     monkeypatch.setattr(dagger, "lead_in_steps", lambda checkpoint: 0)
     monkeypatch.setattr(rec, "run_jobs", run_jobs)
     args = argparse.Namespace(seed=500_000, rollouts=1, rollout_steps=40, label_every=20, segment_steps=10,
-                              near_port=None, repo_id=REPO, dataset_root=tmp_path, workers=2, backend="ray",
-                              ray_address="auto")
+                              near_port=None, near_chief=None, repo_id=REPO, dataset_root=tmp_path, workers=2,
+                              backend="ray", ray_address="auto")
     with pytest.raises(KeyboardInterrupt):
         dagger.train_round(1, tmp_path / "policy", "0" * 64, SETTINGS, args)
     assert calls[0][4:] == (2, 1, "ray", "auto")  # workers, group, backend, address
