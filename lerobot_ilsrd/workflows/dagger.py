@@ -368,20 +368,15 @@ def main(argv=None) -> None:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.decay_lr is not None and not (math.isfinite(args.decay_lr) and args.decay_lr >= 0):
         p.error(f"--decay-lr must be finite and >= 0, got {args.decay_lr}")
-    if args.near_port is not None:
-        radius, every = args.near_port
-        if not (math.isfinite(radius) and radius > 0):
-            p.error(f"--near-port RADIUS must be finite and > 0 (m), got {radius}")
+    for name, threshold, unit in (("near_port", "RADIUS", "m"), ("near_chief", "BRAKING", "N/kg")):
+        if getattr(args, name) is None:
+            continue
+        flag, (value, every) = f"--{name.replace('_', '-')}", getattr(args, name)
+        if not (math.isfinite(value) and value > 0):
+            p.error(f"{flag} {threshold} must be finite and > 0 ({unit}), got {value}")
         if not (every >= 1 and every == int(every)):
-            p.error(f"--near-port STEPS must be an integer >= 1, got {every}")
-        args.near_port = [radius, int(every)]
-    if args.near_chief is not None:
-        braking, every = args.near_chief
-        if not (math.isfinite(braking) and braking > 0):
-            p.error(f"--near-chief BRAKING must be finite and > 0 (N/kg), got {braking}")
-        if not (every >= 1 and every == int(every)):
-            p.error(f"--near-chief STEPS must be an integer >= 1, got {every}")
-        args.near_chief = [braking, int(every)]
+            p.error(f"{flag} STEPS must be an integer >= 1, got {every}")
+        setattr(args, name, [value, int(every)])
     if args.rollouts > ROUND_SEED_STRIDE:
         p.error(f"--rollouts must be <= {ROUND_SEED_STRIDE} (round r rolls out seeds seed+{ROUND_SEED_STRIDE}·r+i), "
                 f"got {args.rollouts}")
