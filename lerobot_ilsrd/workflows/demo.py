@@ -53,13 +53,13 @@ from ..envs.metrics import wilson_interval
 from ..envs.task import EPISODE_STEPS
 from ..lerobot_cli import FINAL_CHECKPOINT, command, lerobot_train, offline_env
 from ..presets import preset_path
-from .dagger import final_checkpoint
+from .dagger import ROUND_SEED_STRIDE, final_checkpoint
 
 REPO_ID = "local/spacecraft_docking_demo"
 STAGES_FILE = "stages.json"
 STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "dagger_near_chief", "lerobot_eval", "benchmark")
 # The near-chief rounds' rollouts start here in the dagger range, clear of the first DAgger stage's
-# (seed + 1000·r + i for its rounds r), which parse_args checks.
+# (seed + ROUND_SEED_STRIDE·r + i for its rounds r), which parse_args checks.
 NEAR_CHIEF_SEED = seeds.first("dagger") + 70_000
 # The expert, plants and κ of each recipe (None: the recorder's, or the preset's, own default).
 RECIPES = {
@@ -261,7 +261,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     if not (math.isfinite(braking) and braking > 0 and every >= 1 and every == int(every)):
         p.error(f"--near-chief needs BRAKING > 0 (N/kg) and an integer STEPS >= 1, got {braking:g} {every:g}")
     args.near_chief = [braking, int(every)]
-    first_rollouts = seeds.first("dagger") + 1000 * args.dagger_rounds + args.dagger_rollouts
+    first_rollouts = seeds.first("dagger") + ROUND_SEED_STRIDE * args.dagger_rounds + args.dagger_rollouts
     if args.near_chief_rounds and first_rollouts > NEAR_CHIEF_SEED:
         p.error(f"--dagger-rounds {args.dagger_rounds} with --dagger-rollouts {args.dagger_rollouts} reach rollout seed "
                 f"{first_rollouts}, into the near-chief rounds' (from {NEAR_CHIEF_SEED}); use fewer")
@@ -280,7 +280,7 @@ def run_settings(args: argparse.Namespace) -> dict:
     recipe's values left out, as runs from before these flags (and recipes) wrote them."""
     settings = {k: v for k, v in vars(args).items() if k not in ("output_dir", "recipe")}
     for name, value in RECIPES["nominal"].items():
-        if name != "expert" and name in settings and settings[name] == value:
+        if name != "expert" and settings[name] == value:
             del settings[name]
     if not args.near_chief_rounds:
         for name in NEAR_CHIEF_SETTINGS:
