@@ -50,9 +50,9 @@ def rescues(folders: list[Path], before: list[float], expert: str = "mpc", optio
             states, actions = trajectory["states"], trajectory["actions"]
             end = len(states) - 1
             for k in before:
-                step = max(0, end - round(k / TASK.dt))
+                lead = round(k / TASK.dt)  # steps
+                step = max(0, end - lead)
                 taken = take_over(row, states, step, expert, options or {}, max_steps)
-                lead = round(k / TASK.dt)
                 out.append({"folder": str(folder), "seed": row["seed"], "env_kwargs": row["env_kwargs"], "before_s": k,
                             "distance": float(np.linalg.norm(states[step, :3])),
                             "closing_speed": float(closing_speed(states[step:step + 1])[0]),

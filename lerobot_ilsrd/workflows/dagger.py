@@ -5,8 +5,8 @@ Each round: roll the current policy out in `SpacecraftDocking-v0`; from every
 append those segments (the expert's own labels) to the dataset with the recorder (with
 ``--near-port RADIUS STEPS``, also every STEPS-th state of an approach's last RADIUS metres before
 it docks; with ``--near-chief BRAKING STEPS``, every STEPS-th state from which stopping short of
-the chief's keep-out sphere takes more than BRAKING N/kg); fine-tune the policy on the grown dataset with `lerobot-train --policy.path=...`;
-measure the docking rate on held-out seeds. The expert is an MPC, so it can be asked anywhere the learner goes.
+the chief's keep-out sphere takes more than BRAKING N/kg); fine-tune the policy on the grown
+dataset with `lerobot-train --policy.path=...`; measure the docking rate on held-out seeds. The expert is an MPC, so it can be asked anywhere the learner goes.
 
 Resumable round by round: ``<output-dir>/dagger.json`` holds the settings and every finished
 round (its starting and resulting checkpoints' digests, written atomically after each step), so

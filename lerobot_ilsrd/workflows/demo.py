@@ -134,11 +134,19 @@ def train_command(preset: str, steps: int, dataset: Path, out: Path, args, polic
         **{f"policy.{k}": v for k, v in (policy or {}).items()}})
 
 
+def dagger_rounds(out: Path) -> list[tuple[str, dict]]:
+    """(name, dagger.json entry) of every DAgger round of the demo run in `out`: the first stage's
+    from round 0, then the near-chief stage's trained rounds, if it ran (its round 0 is the first
+    stage's last checkpoint again)."""
+    rounds = [(str(r["round"]), r) for r in json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]]
+    near = out / "dagger_near_chief" / "dagger.json"
+    if near.is_file():
+        rounds += [(f"near-chief {r['round']}", r) for r in json.loads(near.read_text())["rounds"] if r["round"] > 0]
+    return rounds
+
+
 def write_report(out: Path, args, stages: Stages) -> str:
-    dagger = [(str(r["round"]), r) for r in json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]]
-    if args.near_chief_rounds:
-        dagger += [(f"near-chief {r['round']}", r) for r in
-                   json.loads((out / "dagger_near_chief" / "dagger.json").read_text())["rounds"] if r["round"] > 0]
+    dagger = dagger_rounds(out)
     ev = json.loads((out / "lerobot_eval" / "eval_info.json").read_text())["overall"]
     n_eval = int(ev["n_episodes"])
     k_eval = round(ev["pc_success"] / 100 * n_eval)

@@ -3,8 +3,9 @@
 Runs ``python -m lerobot_ilsrd.workflows.demo --seed S --output-dir <output-dir>/seed_S`` for each seed,
 one after the other (each resumable, as the demo is), passing every other flag on to the demo,
 then writes ``<output-dir>/summary.md``: per seed, the test-seed docking rate under lerobot-eval
-and ilsrd-benchmark (final state, 95 % Wilson interval), the last DAgger round's validation
-rate after every DAgger round (the near-chief rounds' too) and the demo's own stage wall times. A benchmark run, not a test: each seed is a full demo.
+and ilsrd-benchmark (final state, 95 % Wilson interval), the validation rate after every DAgger
+round (the near-chief rounds' too) and the demo's own stage wall times. A benchmark run, not a
+test: each seed is a full demo.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 
 from ..dataset_tools.provenance import write_atomic
 from ..envs.metrics import wilson_interval
+from .demo import dagger_rounds
 
 
 def seed_row(out: Path, seed: int) -> str:
@@ -30,9 +32,7 @@ def seed_row(out: Path, seed: int) -> str:
     bench = results["summaries"]["heldout"]["IL-SRD"]
     n_b = sum(r["controller"] == "ilsrd" for r in results["episodes"])
     blo, bhi = bench["success_interval"]
-    rounds = [r for stage in ("dagger", "dagger_near_chief") if (out / stage / "dagger.json").is_file()
-              for r in json.loads((out / stage / "dagger.json").read_text())["rounds"]
-              if "success_rate" in r and (stage == "dagger" or r["round"] > 0)]
+    rounds = [r for _, r in dagger_rounds(out) if "success_rate" in r]
     val = " → ".join(f"{r['success_rate']:.0%}" for r in rounds)
     times = " / ".join(f"{stages[s] / 60:.1f}" for s in stages)
     return (f"| {seed} | {k}/{n} [{lo:.0%}, {hi:.0%}] | {bench['success_rate']:.0%} of {n_b} [{blo:.0%}, {bhi:.0%}] "
