@@ -29,6 +29,7 @@ def test_rows_pool_their_runs_and_pair_like_ilsrd_paired(runs, tmp_path):
                        "--output-dir", str(out)])
     result = json.loads((out / "pooled.json").read_text())["summaries"]
     own = {f: json.loads((f / "sweep.json").read_text())["summaries"] for f in (a, b)}
+    assert set(result["noise"]["PD"]) == {"0", "3"}  # the nominal env joins the sweep that did not fly it
     for name, levels in (("mass", ("1", "2")), ("noise", ("3",))):
         assert (out / f"fig_{name}.png").stat().st_size > 10_000
         for level in levels:

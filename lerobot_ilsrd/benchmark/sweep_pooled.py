@@ -10,7 +10,8 @@ python -m lerobot_ilsrd.benchmark.sweep_pooled --output-dir OUT \
 A row is ``NAME=FOLDER[:CONTROLLER],...``: the named controller's episodes in each folder (one
 folder a training run; the controller may be left out where a folder holds one). Every folder must
 hold the same sweeps, levels, seeds and episode length (its ``sweep.json``) and every episode of
-each point, or the tool says which is missing. ``--compare B=A`` pairs B's folders with A's in
+each point, or the tool says which is missing; the nominal level joins each sweep where every
+folder holds it (one env shared by all sweeps). ``--compare B=A`` pairs B's folders with A's in
 order, episode by episode (`paired.episode_id`), and adds McNemar's exact test of docking at each
 point. Writes ``pooled.md`` (a table per sweep: docked pooled with its 95 % interval, per run, the
 collisions with the chief, ATTP and ATRP), ``pooled.json`` and ``fig_<sweep>.png`` (`sweep.plot`).
@@ -79,17 +80,21 @@ def pool(rows: dict[str, list[tuple[Path, str | None]]], compare: dict[str, str]
                     raise ValueError(f"{folder}: {key} {s[key]} differs from {first}'s {settings[key]}")
             episodes[name, folder, controller] = rows_by_episode(folder, controller)
     seeds = range(settings["seed"], settings["seed"] + settings["episodes"])
+    steps = settings["episode_steps"]
     out = {}
     for sweep_name, levels in settings["sweeps"].items():
         sweep = SWEEPS[sweep_name]
+        # The nominal env is one point shared by every sweep: drawn in each where every folder holds it.
+        if all(len(point_rows(e, sweep, sweep.nominal, seeds, steps)) == len(seeds) for e in episodes.values()):
+            levels = sorted({*levels, sweep.nominal})
+        settings["sweeps"][sweep_name] = levels
         out[sweep_name] = {}
         for name, folders in rows.items():
             out[sweep_name][name] = {}
             for level in levels:
                 per_run = []
                 for folder, controller in folders:
-                    point = point_rows(episodes[name, folder, controller], sweep, level, seeds,
-                                       settings["episode_steps"])
+                    point = point_rows(episodes[name, folder, controller], sweep, level, seeds, steps)
                     if len(point) != len(seeds):
                         raise ValueError(f"{folder}: {len(point)} of the {len(seeds)} episodes of "
                                          f"{controller or 'its controller'} at {sweep_name} = {level:g}")
