@@ -27,7 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
@@ -185,7 +185,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in args.sweeps:
         sweep = SWEEPS[name]
         if name in levels:
-            sweep = Sweep(sweep.label, levels[name], sweep.nominal, sweep.env_kwargs)
+            sweep = replace(sweep, levels=levels[name])
             try:  # the env's own checks name the bad value (e.g. a negative gain)
                 for level in sweep.levels:
                     sweep.protocol(level, ()).make_env(2).close()

@@ -22,12 +22,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from ..dataset_tools.provenance import CorruptFileError, write_atomic
 from ..envs import metrics
 from ..output_dir import create_output_dir
-from .paired import episode_id, rows_by_episode
+from .paired import rows_by_episode
 from .sweep import SWEEPS, Sweep, plot, point_summary
 
 SETTINGS_FILE = "sweep.json"
@@ -81,41 +82,35 @@ def pool(rows: dict[str, list[tuple[Path, str | None]]], compare: dict[str, str]
             episodes[name, folder, controller] = rows_by_episode(folder, controller)
     seeds = range(settings["seed"], settings["seed"] + settings["episodes"])
     steps = settings["episode_steps"]
-    out = {}
-    for sweep_name, levels in settings["sweeps"].items():
+    levels = {}
+    for sweep_name, flown in settings["sweeps"].items():
         sweep = SWEEPS[sweep_name]
         # The nominal env is one point shared by every sweep: drawn in each where every folder holds it.
-        if all(len(point_rows(e, sweep, sweep.nominal, seeds, steps)) == len(seeds) for e in episodes.values()):
-            levels = sorted({*levels, sweep.nominal})
-        settings["sweeps"][sweep_name] = levels
-        out[sweep_name] = {}
+        shared = all(len(point_rows(e, sweep, sweep.nominal, seeds, steps)) == len(seeds) for e in episodes.values())
+        levels[sweep_name] = sorted({*flown, sweep.nominal}) if shared else list(flown)
+    runs, out = {}, {}
+    for sweep_name, sweep_levels in levels.items():
         for name, folders in rows.items():
-            out[sweep_name][name] = {}
-            for level in levels:
+            for level in sweep_levels:
                 per_run = []
                 for folder, controller in folders:
-                    point = point_rows(episodes[name, folder, controller], sweep, level, seeds, steps)
+                    point = point_rows(episodes[name, folder, controller], SWEEPS[sweep_name], level, seeds, steps)
                     if len(point) != len(seeds):
                         raise ValueError(f"{folder}: {len(point)} of the {len(seeds)} episodes of "
                                          f"{controller or 'its controller'} at {sweep_name} = {level:g}")
                     per_run.append(point)
+                runs[sweep_name, name, level] = per_run
                 summary = point_summary([r for p in per_run for r in p.values()])
                 summary["docked_per_run"] = [sum(r["metrics"]["success"] for r in p.values()) for p in per_run]
-                summary["points"] = per_run
-                out[sweep_name][name][level] = summary
+                out.setdefault(sweep_name, {}).setdefault(name, {})[level] = summary
     for b, a in compare.items():
-        for points in out.values():
-            for level, pb in points[b].items():
-                pa = points[a][level]
+        for (sweep_name, name, level), per_run_b in runs.items():
+            if name == b:
                 pairs = [(ra[key]["metrics"]["success"], rb[key]["metrics"]["success"])
-                         for ra, rb in zip(pa["points"], pb["points"]) for key in ra.keys() & rb.keys()]
-                pb["paired"] = {"against": a, "pairs": len(pairs),
-                                **metrics.mcnemar([x for x, _ in pairs], [y for _, y in pairs])}
-    for points in out.values():
-        for summaries in points.values():
-            for summary in summaries.values():
-                del summary["points"]
-    return settings, out
+                         for ra, rb in zip(runs[sweep_name, a, level], per_run_b) for key in ra.keys() & rb.keys()]
+                out[sweep_name][b][level]["paired"] = {"against": a, "pairs": len(pairs), **metrics.mcnemar(
+                    [x for x, _ in pairs], [y for _, y in pairs])}
+    return {**settings, "sweeps": levels}, out
 
 
 def table(sweep: Sweep, summaries: dict[str, dict[float, dict]]) -> str:
@@ -163,10 +158,9 @@ def main(argv=None) -> None:
     sections = [f"# Sweeps pooled over training runs\n\n{settings['episodes']} episodes per level and run, seeds "
                 f"{settings['seed']}-{settings['seed'] + settings['episodes'] - 1}, {settings['episode_steps']} steps; "
                 f"docked judged at the final state. Rows: `{json.dumps(runs)}`.\n"]
+    runs_per_row = {len(folders) for folders in rows.values()}
     for sweep_name, summaries in pooled.items():
-        sweep = Sweep(SWEEPS[sweep_name].label, tuple(settings["sweeps"][sweep_name]), SWEEPS[sweep_name].nominal,
-                      SWEEPS[sweep_name].env_kwargs)
-        runs_per_row = {len(folders) for folders in rows.values()}
+        sweep = replace(SWEEPS[sweep_name], levels=tuple(settings["sweeps"][sweep_name]))
         plot(sweep, summaries, out / f"fig_{sweep_name}.png",
              f"{sweep_name}: {settings['episodes']} episodes per point and run "
              f"({'/'.join(str(n) for n in sorted(runs_per_row))} runs a row)")
