@@ -14,7 +14,8 @@ $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "error: Python 3.12 not found (set PYTHON312=/path/to/python3.12)"; exit 1; }
 	test -x $(PY) || $(PYTHON312) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[test,viz,ray]"
+	@# No pip cache: torch's CUDA wheels are ~3.5 GB, and a cached copy beside the installed one has run CI out of disk.
+	$(PY) -m pip install -q --no-cache-dir -e ".[test,viz,ray]"
 	touch $@
 
 install: $(VENV)/.installed

@@ -1,15 +1,24 @@
 """Shared fixtures: a tiny PD-recorded dataset, an ilsrd checkpoint trained on it by lerobot-train,
 and one tiny ablation run through ilsrd-ablation (its output read by the benchmark and Ray tests)."""
 
+import atexit
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from types import SimpleNamespace
 
-import pytest
+# Every LeRobotDataset load converts its parquet files into an Arrow copy in the `datasets` cache
+# (~/.cache/huggingface/datasets by default) and never removes it: a test run's loads go to a
+# directory of their own, set before `datasets` is imported and removed when the run ends.
+os.environ["HF_DATASETS_CACHE"] = tempfile.mkdtemp(prefix="ilsrd-tests-hf-datasets-")
+atexit.register(shutil.rmtree, os.environ["HF_DATASETS_CACHE"], ignore_errors=True)
 
-from lerobot_ilsrd.dataset_tools import record as rec
+import pytest  # noqa: E402
+
+from lerobot_ilsrd.dataset_tools import record as rec  # noqa: E402
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
