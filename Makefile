@@ -8,7 +8,7 @@ PYTHON312 ?= $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python
 export HF_HUB_OFFLINE ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: install test demo demo-robust demo-nominal demo-seeds bench
+.PHONY: install test demo demo-robust demo-authority demo-nominal demo-seeds bench
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "error: Python 3.12 not found (set PYTHON312=/path/to/python3.12)"; exit 1; }
@@ -30,6 +30,11 @@ demo: install
 # but over make demo's 30-minute budget (34.4 min here), so a command of its own.
 demo-robust: install
 	$(PY) -m lerobot_ilsrd.workflows.demo --near-chief-rounds 2 --output-dir outputs/demo-robust
+
+# The robust recipe with an authority-reading student (50 steps), DAgger on the `authority` plants and three
+# near-chief rounds (AN3, 2026-12-24): docks where the thrust authority is in doubt, not at 10x sensor noise.
+demo-authority: install
+	$(PY) -m lerobot_ilsrd.workflows.demo --recipe authority --output-dir outputs/demo-authority
 
 # The paper's setting, the demo's recipe until 2026-12-21: the MPC on the nominal plant, its own 0.1 m margin.
 demo-nominal: install

@@ -34,12 +34,17 @@ RANGES = {
 }
 # "mild": a well-characterised deputy (±10 % mass and inertia, up to 10 % thrust lost, 2° of
 # misalignment, up to the nominal sensor noise); "wide": a poorly known one (±20 %, up to 30 %
-# lost, 10°, up to 3× the noise), inside the range of the benchmark's sweeps (`benchmark.sweep`).
+# lost, 10°, up to 3× the noise), inside the range of the benchmark's sweeps (`benchmark.sweep`);
+# "authority": a deputy whose thrust authority is in doubt (mass and inertia halved to doubled,
+# 40-130 % of the thrust, up to 60° of misalignment, up to 3× the noise), out to the widened
+# sweep's far levels (the DAgger ranges of `make demo-authority`).
 PRESETS = {
     "mild": {"mass_factor": (0.9, 1.1), "inertia_factor": (0.9, 1.1), "thrust_gain": (0.9, 1.0),
              "thrust_misalignment_deg": (0.0, 2.0), "noise_scale": (0.0, 1.0)},
     "wide": {"mass_factor": (0.8, 1.2), "inertia_factor": (0.8, 1.2), "thrust_gain": (0.7, 1.0),
              "thrust_misalignment_deg": (0.0, 10.0), "noise_scale": (0.0, 3.0)},
+    "authority": {"mass_factor": (0.5, 2.0), "inertia_factor": (0.5, 2.0), "thrust_gain": (0.4, 1.3),
+                  "thrust_misalignment_deg": (0.0, 60.0), "noise_scale": (0.0, 3.0)},
 }
 
 

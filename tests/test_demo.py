@@ -10,7 +10,9 @@ import sys
 from conftest import ENV
 from lerobot_ilsrd.workflows.dagger import final_checkpoint
 
-TINY = ["--recipe", "nominal", "--expert", "pd", "--randomize", "mild", "--dart-sigma", "0.05", "--aggregation-coeff", "-0.3", "--keep-out-features", "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
+TINY = ["--recipe", "nominal", "--expert", "pd", "--randomize", "mild", "--dart-sigma", "0.05", "--aggregation-coeff", "-0.3", "--keep-out-features",
+        "--dagger-randomize", "mild", "thrust_gain=0.8:1.0", "--history-steps", "2", "--history-encoding", "thrust_authority",
+        "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
         "--coverage-steps", "10", "--ilsrd-steps", "2", "--bc-steps", "2", "--batch-size", "4", "--dagger-rounds", "1",
         "--dagger-rollouts", "1", "--label-every", "15", "--segment-steps", "5", "--dagger-train-steps", "2",
         "--near-chief-rounds", "1", "--near-chief-rollouts", "2", "--near-chief-label-every", "15",
@@ -38,7 +40,7 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
     rounds = json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]
     assert [r["round"] for r in rounds] == [0, 1] and (out / "benchmark" / "fig_heldout.png").is_file()
     assert all(r["collisions"] in (0, 1) for r in rounds)  # DAgger's score counts collisions, on the recording's plants
-    assert "plants drawn from the recording ranges" in report and "| collisions with the chief |" in report
+    assert "plants drawn from the DAgger ranges (mild thrust_gain=0.8:1.0)" in report and "| collisions with the chief |" in report
     near = json.loads((out / "dagger_near_chief" / "dagger.json").read_text())
     assert near["settings"]["near_chief"] == [0.08, 5] and near["settings"]["seed"] == 570_000
     assert near["policy_path"] == str(final_checkpoint(out / "dagger"))  # it goes on from the first rounds
@@ -46,12 +48,15 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
     assert json.loads((out / "lerobot_eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
     recording = json.loads((out / "dataset" / "meta" / "ilsrd_recording.json").read_text())  # the robust flags arrived
     assert recording["randomize"] and recording["dart_sigma"] == 0.05
-    validation = [json.loads(line) for line in (out / "dagger" / "validation" / "episodes.jsonl").read_text().splitlines()]
-    assert validation and all(r["env_kwargs"] == {"randomize": recording["randomize"]} for r in validation)
+    dagger_plants = {**recording["randomize"], "thrust_gain": [0.8, 1.0]}  # DAgger's own ranges, not the recording's
+    for stage in ("dagger", "dagger_near_chief"):
+        validation = [json.loads(line) for line in (out / stage / "validation" / "episodes.jsonl").read_text().splitlines()]
+        assert validation and all(r["env_kwargs"] == {"randomize": dagger_plants} for r in validation)
     for model in (out / "train_ilsrd" / "checkpoints" / "last" / "pretrained_model",
                   final_checkpoint(out / "dagger_near_chief")):
         config = json.loads((model / "config.json").read_text())  # κ and the features: trained, DAgger, tested
         assert config["aggregation_coeff"] == -0.3 and config["keep_out_features"] is True
+        assert (config["history_steps"], config["history_encoding"]) == (2, "thrust_authority")
 
     again = demo(out)  # finished stages are skipped
     assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 7
@@ -66,7 +71,7 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
     import shlex
     from pathlib import Path
 
-    from lerobot_ilsrd.workflows.demo import RECIPES, parse_args, run_settings
+    from lerobot_ilsrd.workflows.demo import NO_HISTORY, RECIPES, parse_args, run_settings
 
     robust = parse_args([])
     assert (robust.randomize, robust.expert, robust.dart_sigma) == (["wide"], "mpc_privileged", 0.0)
@@ -85,12 +90,20 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
     assert {k: getattr(nominal, k) for k in RECIPES["nominal"]} == {
         "expert": "mpc", "randomize": None, "dart_sigma": 0.0, "expert_keep_out_margin": None,
         "expert_keep_out_flank_margin": None, "aggregation_coeff": None, "keep_out_features": False,
-        "near_chief_rounds": 0}
+        "near_chief_rounds": 0, **NO_HISTORY}
     assert not set(run_settings(nominal)) & {"recipe", "randomize", "dart_sigma", "expert_keep_out_margin",
                                               "expert_keep_out_flank_margin", "aggregation_coeff", "keep_out_features",
                                               "near_chief_rounds", "near_chief_rollouts", "near_chief"} \
         and run_settings(nominal)["expert"] == "mpc"
     assert run_settings(robust)["expert_keep_out_flank_margin"] == 1.0
+    assert not set(run_settings(robust)) & {"dagger_randomize", "history_steps", "history_encoding"}  # resumes older runs
+    line = (Path(__file__).parents[1] / "Makefile").read_text().split("\ndemo-authority:", 1)[1].split("\n\n", 1)[0]
+    authority = parse_args(shlex.split(line.split("lerobot_ilsrd.workflows.demo", 1)[1]))
+    assert (authority.dagger_randomize, authority.history_steps, authority.history_encoding,
+            authority.near_chief_rounds) == (["authority"], 50, "thrust_authority", 3)
+    assert {k: getattr(authority, k) for k in RECIPES["robust"] if k not in NO_HISTORY and k != "near_chief_rounds"} \
+        == {k: getattr(robust, k) for k in RECIPES["robust"] if k not in NO_HISTORY and k != "near_chief_rounds"}
+    assert str(authority.output_dir).endswith("outputs/demo-authority") and run_settings(authority)["history_steps"] == 50
 
 
 def test_bad_near_chief_settings_are_refused_naming_them(capsys):
@@ -102,7 +115,12 @@ def test_bad_near_chief_settings_are_refused_naming_them(capsys):
                                                       "got 0 5"),
                         (["--near-chief-rounds", "-1"], "--near-chief-rounds must be >= 0, got -1"),
                         (["--dagger-rounds", "70", "--near-chief-rounds", "1"],
-                         "reach rollout seed 570020, into the near-chief rounds' (from 570000)")):
+                         "reach rollout seed 570020, into the near-chief rounds' (from 570000)"),
+                        (["--history-steps", "-2"], "--history-steps must be >= 0, got -2"),
+                        (["--history-encoding", "authority"], "--history-encoding authority estimates from the window: "
+                                                              "it needs --history-steps >= 1, got 0"),
+                        (["--dagger-randomize", "thrust_gain=1.3:0.4"], "--dagger-randomize: "),
+                        (["--dagger-randomize", "heavy"], "--dagger-randomize: ")):
         with pytest.raises(SystemExit):
             parse_args(argv)
         assert match in capsys.readouterr().err

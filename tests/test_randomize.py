@@ -79,6 +79,12 @@ def test_a_changed_range_leaves_the_other_draws_alone_and_presets_are_ranges():
         assert a["mass_factor"] == b["mass_factor"] and a["thrust_gain"] == [1.0] * 3 != b["thrust_gain"]
     assert SpacecraftDockingEnv(randomize="wide").randomize == randomization.PRESETS["wide"]
     assert not SpacecraftDockingEnv(randomize={}).randomize
+    from lerobot_ilsrd.benchmark.sweep import WIDE_LEVELS  # "authority" spans the widened sweep's plant levels
+
+    authority = randomization.PRESETS["authority"]
+    for sweep, key in (("mass", "mass_factor"), ("mass", "inertia_factor"), ("thrust_gain", "thrust_gain"),
+                       ("misalignment", "thrust_misalignment_deg")):
+        assert authority[key] == (min(WIDE_LEVELS[sweep]), max(WIDE_LEVELS[sweep]))
 
 
 def test_a_plant_replays_through_reset_options():
@@ -104,7 +110,7 @@ def test_a_plant_replays_through_reset_options():
     ({"thrust_misalignment_deg": (0, 200)}, r"randomize\['thrust_misalignment_deg'\].*<= 180"),
     ({"mass_factor": 1.1}, r"randomize\['mass_factor'\].*got 1.1"),
     ({"mass": (0.8, 1.2)}, r"randomize key must be one of .*got 'mass'"),
-    ("extreme", r"randomize \(a preset name\) must be one of \('mild', 'wide'\), got 'extreme'"),
+    ("extreme", r"randomize \(a preset name\) must be one of \('mild', 'wide', 'authority'\), got 'extreme'"),
     (3, "randomize must be a dict of ranges or a preset name"),
 ])
 def test_bad_ranges_are_refused_naming_the_field(randomize, match):
@@ -271,11 +277,11 @@ def test_record_on_randomised_plants_with_the_privileged_expert_and_dart(tmp_pat
 
 
 @pytest.mark.parametrize("argv, match", [
-    (["--randomize", "extreme"], "--randomize: randomize (a preset name) must be one of ('mild', 'wide')"),
+    (["--randomize", "extreme"], "--randomize: randomize (a preset name) must be one of ('mild', 'wide', 'authority')"),
     (["--randomize", "mass_factor=1.2:0.8"], "--randomize: randomize['mass_factor'] must be a range"),
     (["--randomize", "thrust_gain=0:1"], "--randomize: randomize['thrust_gain'] must be a range (low, high) of "
                                          "finite numbers with low <= high, each > 0, got (0.0, 1.0)"),
-    (["--randomize", "mass_factor=1"], "--randomize: items must be a preset name ('mild', 'wide') or KEY=LO:HI"),
+    (["--randomize", "mass_factor=1"], "--randomize: items must be a preset name ('mild', 'wide', 'authority') or KEY=LO:HI"),
     (["--randomize", "gain=0.7:1"], "--randomize: randomize key must be one of"),
     (["--randomize", "noise_scale=0:3", "--obs-noise-std", "0.01"], "obs_noise_std is set too"),
     (["--dart-sigma", "1.5"], "--dart-sigma must be in [0, 1] (a fraction of the action bound), got 1.5"),

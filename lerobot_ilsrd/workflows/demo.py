@@ -22,7 +22,12 @@ DART, and trains `ilsrd` with κ = −0.5 (the newest chunks weigh most; since 2
 rounds (chosen on validation seeds on 2026-12-23; over this demo's 30-minute budget, so not its default);
 DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
 benchmark) the nominal one. ``nominal`` (`make demo-nominal`, the demo's recipe until then) is
-the paper's setting: the MPC on the nominal plant with its own 0.1 m margin.
+the paper's setting: the MPC on the nominal plant with its own 0.1 m margin. ``authority``
+(`make demo-authority`, 2026-12-24's AN3, chosen on validation seeds, then flown on test seeds:
+the better controller where the thrust authority is in doubt, not at 10× sensor noise nor at
+nominal, see the README) is the robust recipe with a student that reads its last 50 steps'
+thrust authority (``--history-steps 50 --history-encoding thrust_authority``), DAgger's
+rollouts on the `authority` plants (``--dagger-randomize``) and three near-chief rounds.
 `--dart-sigma` adds DART noise to the expert's executed actions.
 
 Seeds (see `dataset_tools.seeds`): recording, coverage, DAgger rollouts, validation (DAgger's
@@ -48,10 +53,11 @@ from pathlib import Path
 
 from ..dataset_tools import seeds
 from ..dataset_tools.provenance import write_atomic
-from ..dataset_tools.record import EXPERTS
+from ..dataset_tools.record import EXPERTS, parse_randomize
 from ..envs.metrics import wilson_interval
 from ..envs.task import EPISODE_STEPS
 from ..lerobot_cli import FINAL_CHECKPOINT, command, lerobot_train, offline_env
+from ..policies.ilsrd.configuration_ilsrd import HISTORY_ENCODINGS
 from ..presets import preset_path
 from .dagger import ROUND_SEED_STRIDE, final_checkpoint
 
@@ -62,14 +68,17 @@ STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "dagger_near_ch
 # (seed + ROUND_SEED_STRIDE·r + i for its rounds r), which parse_args checks.
 NEAR_CHIEF_SEED = seeds.first("dagger") + 70_000
 # The expert, plants and κ of each recipe (None: the recorder's, or the preset's, own default).
+NO_HISTORY = {"dagger_randomize": None, "history_steps": 0, "history_encoding": "steps"}
 RECIPES = {
     "robust": {"expert": "mpc_privileged", "randomize": ["wide"], "dart_sigma": 0.0,
                "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0, "aggregation_coeff": -0.5,
-               "keep_out_features": False, "near_chief_rounds": 0},
+               "keep_out_features": False, "near_chief_rounds": 0, **NO_HISTORY},
     "nominal": {"expert": "mpc", "randomize": None, "dart_sigma": 0.0,
                 "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None, "aggregation_coeff": None,
-                "keep_out_features": False, "near_chief_rounds": 0},
+                "keep_out_features": False, "near_chief_rounds": 0, **NO_HISTORY},
 }
+RECIPES["authority"] = {**RECIPES["robust"], "dagger_randomize": ["authority"], "history_steps": 50,
+                        "history_encoding": "thrust_authority", "near_chief_rounds": 3}
 # The near-chief rounds' settings, dropped from a run's settings without them (runs from before).
 NEAR_CHIEF_SETTINGS = ("near_chief_rounds", "near_chief_rollouts", "near_chief", "near_chief_label_every")
 UNSET = object()  # a recipe's flag not given on the command line
@@ -145,6 +154,13 @@ def dagger_rounds(out: Path) -> list[tuple[str, dict]]:
     return rounds
 
 
+def dagger_plants(args) -> str:
+    """The plants DAgger's rounds were scored on, in words."""
+    if args.dagger_randomize:
+        return f"plants drawn from the DAgger ranges ({' '.join(args.dagger_randomize)})"
+    return "plants drawn from the recording ranges" if args.randomize else "nominal plant"
+
+
 def write_report(out: Path, args, stages: Stages) -> str:
     dagger = dagger_rounds(out)
     ev = json.loads((out / "lerobot_eval" / "eval_info.json").read_text())["overall"]
@@ -175,7 +191,7 @@ def write_report(out: Path, args, stages: Stages) -> str:
               "Measured by the demo's own stage timer (stages run in earlier, interrupted invocations count with "
               "the time of the run that finished them).", "",
               f"## DAgger rounds (docked at the end, validation seeds {val}, "
-              f"{'plants drawn from the recording ranges' if args.randomize else 'nominal plant'})", "",
+              f"{dagger_plants(args)})", "",
               "| round | expert segments | docked | collisions with the chief | mean terminal position error (m) |",
               "|---|---|---|---|---|"]
     lines += [f"| {name} | {r.get('segments', '—')} | {r['success_rate']:.0%} | "
@@ -193,8 +209,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
     p.add_argument("--recipe", choices=RECIPES, default="robust",
-                   help="the expert, plants, κ, the keep-out features and the near-chief rounds (the eight flags below, "
-                        "each overriding it when given)")
+                   help="the expert, plants, κ, the keep-out features, the near-chief rounds and the history (the eleven "
+                        "flags below, each overriding it when given)")
     p.add_argument("--expert", choices=EXPERTS, default=UNSET, help="the labeller, recording and DAgger (ilsrd-record)")
     p.add_argument("--randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
                    help="record and roll out DAgger on per-episode plants drawn from these ranges (ilsrd-record)")
@@ -216,6 +232,13 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="DAgger rounds after the first ones that also label every STEPS-th state from which stopping "
                         "short of the chief's keep-out sphere takes more than BRAKING N/kg (ilsrd-dagger --near-chief); "
                         "0: none (make demo-robust: 2)")
+    p.add_argument("--dagger-randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
+                   help="DAgger's rollouts, labels and per-round score on plants drawn from these ranges instead "
+                        "(ilsrd-dagger --randomize; None in the recipe: the recording's)")
+    p.add_argument("--history-steps", type=int, default=UNSET, metavar="K",
+                   help="ilsrd conditions on its last K steps (lerobot-train --policy.history_steps; 0: none)")
+    p.add_argument("--history-encoding", choices=HISTORY_ENCODINGS, default=UNSET,
+                   help="what of that window ilsrd sees (lerobot-train --policy.history_encoding)")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -254,9 +277,18 @@ def parse_args(argv=None) -> argparse.Namespace:
                  "segment_steps", "dagger_train_steps", "validation_episodes", "test_episodes", "workers"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("seed", "episodes", "coverage_episodes", "num_workers", "near_chief_rounds"):
+    for name in ("seed", "episodes", "coverage_episodes", "num_workers", "near_chief_rounds", "history_steps"):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.history_encoding != "steps" and not args.history_steps:
+        p.error(f"--history-encoding {args.history_encoding} estimates from the window: it needs --history-steps >= 1, "
+                f"got {args.history_steps}")
+    for flag, items in (("--randomize", args.randomize), ("--dagger-randomize", args.dagger_randomize)):
+        try:
+            if items:
+                parse_randomize(items)
+        except ValueError as e:
+            p.error(f"{flag}: {e}")
     if not 0 <= args.target_coverage <= 1:  # also refuses nan
         p.error(f"--target-coverage must be in [0, 1], got {args.target_coverage}")
     if not 0 <= args.dart_sigma < math.inf:  # also refuses nan
@@ -304,6 +336,8 @@ def main(argv=None) -> None:
     dataset = out / "dataset"
     steps = args.episode_steps
     robust = [*(["--randomize", *args.randomize] if args.randomize else []), "--dart-sigma", args.dart_sigma]
+    plants = args.dagger_randomize or args.randomize
+    dagger_robust = [*(["--randomize", *plants] if plants else []), "--dart-sigma", args.dart_sigma]
     margin = [a for flag, value in (("--expert-keep-out-margin", args.expert_keep_out_margin),
                                     ("--expert-keep-out-flank-margin", args.expert_keep_out_flank_margin))
               if value is not None for a in (flag, value)]
@@ -316,7 +350,9 @@ def main(argv=None) -> None:
     # Vanilla BC is the paper's plain baseline: it learns from the demonstrations only, so it
     # trains before DAgger grows the dataset.
     policy = {**({} if args.aggregation_coeff is None else {"aggregation_coeff": args.aggregation_coeff}),
-              **({"keep_out_features": True} if args.keep_out_features else {})}
+              **({"keep_out_features": True} if args.keep_out_features else {}),
+              **({"history_steps": args.history_steps, "history_encoding": args.history_encoding}
+                 if args.history_steps else {})}
     stages.run("train_ilsrd", train_command("ilsrd_cpu", args.ilsrd_steps, dataset, out / "train_ilsrd", args, policy),
                reset=out / "train_ilsrd")
     stages.run("train_vanilla_bc", train_command("vanilla_bc_cpu", args.bc_steps, dataset, out / "train_vanilla_bc",
@@ -327,7 +363,7 @@ def main(argv=None) -> None:
         "--rollouts", args.dagger_rollouts, "--rollout-steps", steps, "--label-every", args.label_every,
         "--segment-steps", args.segment_steps, "--train-steps", args.dagger_train_steps,
         "--batch-size", args.batch_size or 64, "--eval-episodes", args.validation_episodes, "--eval-steps", steps,
-        "--decay-lr", args.dagger_decay_lr, "--expert", args.expert, *robust,
+        "--decay-lr", args.dagger_decay_lr, "--expert", args.expert, *dagger_robust,
         "--workers", args.workers, "--num-workers", args.num_workers))
     ilsrd = final_checkpoint(out / "dagger")
     if args.near_chief_rounds:
@@ -338,7 +374,7 @@ def main(argv=None) -> None:
             "--near-chief", *args.near_chief, "--segment-steps", args.segment_steps,
             "--train-steps", args.dagger_train_steps, "--batch-size", args.batch_size or 64,
             "--eval-episodes", args.validation_episodes, "--eval-steps", steps, "--decay-lr", args.dagger_decay_lr,
-            "--seed", NEAR_CHIEF_SEED, "--expert", args.expert, *robust,
+            "--seed", NEAR_CHIEF_SEED, "--expert", args.expert, *dagger_robust,
             "--workers", args.workers, "--num-workers", args.num_workers))
         ilsrd = final_checkpoint(out / "dagger_near_chief")
     bc = out / "train_vanilla_bc" / FINAL_CHECKPOINT
