@@ -31,8 +31,8 @@ demo: install
 demo-robust: install
 	$(PY) -m lerobot_ilsrd.workflows.demo --near-chief-rounds 2 --output-dir outputs/demo-robust
 
-# The robust recipe with an authority-reading student (50 steps), DAgger on the `authority` plants and three
-# near-chief rounds (AN3, 2026-12-24): docks where the thrust authority is in doubt, not at 10x sensor noise.
+# The robust recipe with an authority-reading student (50 steps), DAgger on the `authority` plants, three
+# near-chief rounds, then 2 DAgger + 1 near-chief round with noise to 10x (AN3N, 2026-12-24; see the README).
 demo-authority: install
 	$(PY) -m lerobot_ilsrd.workflows.demo --recipe authority --output-dir outputs/demo-authority
 

@@ -16,6 +16,7 @@ TINY = ["--recipe", "nominal", "--expert", "pd", "--randomize", "mild", "--dart-
         "--coverage-steps", "10", "--ilsrd-steps", "2", "--bc-steps", "2", "--batch-size", "4", "--dagger-rounds", "1",
         "--dagger-rollouts", "1", "--label-every", "15", "--segment-steps", "5", "--dagger-train-steps", "2",
         "--near-chief-rounds", "1", "--near-chief-rollouts", "2", "--near-chief-label-every", "15",
+        "--second-dagger-rounds", "1", "--second-near-chief-rounds", "1", "--second-randomize", "mild", "noise_scale=0:2",
         "--validation-episodes", "1", "--test-episodes", "1", "--workers", "1", "--num-workers", "0"]
 
 
@@ -32,34 +33,44 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
     summary = (tmp_path / "seeds" / "summary.md").read_text()
     assert "| 1000 | " in summary and "of 1 [" in summary
     stages = json.loads((out / "stages.json").read_text())["done"]
-    assert list(stages) == ["record", "train_ilsrd", "train_vanilla_bc", "dagger", "dagger_near_chief", "lerobot_eval",
-                            "benchmark"]
+    assert list(stages) == ["record", "train_ilsrd", "train_vanilla_bc", "dagger", "dagger_near_chief", "second_dagger",
+                            "second_dagger_near_chief", "lerobot_eval", "benchmark"]
     report = (out / "report.md").read_text()
     assert "lerobot-eval" in report and "| **total** |" in report and "| IL-SRD |" in report and "| MPC |" in report
     assert "docked at the end" in report and "300000–300000" in report
     rounds = json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]
     assert [r["round"] for r in rounds] == [0, 1] and (out / "benchmark" / "fig_heldout.png").is_file()
     assert all(r["collisions"] in (0, 1) for r in rounds)  # DAgger's score counts collisions, on the recording's plants
-    assert "plants drawn from the DAgger ranges (mild thrust_gain=0.8:1.0)" in report and "| collisions with the chief |" in report
+    assert "plants drawn from the DAgger ranges (mild thrust_gain=0.8:1.0); the second pass's from mild noise_scale=0:2" \
+        in report and "| collisions with the chief |" in report
     near = json.loads((out / "dagger_near_chief" / "dagger.json").read_text())
     assert near["settings"]["near_chief"] == [0.08, 5] and near["settings"]["seed"] == 570_000
     assert near["policy_path"] == str(final_checkpoint(out / "dagger"))  # it goes on from the first rounds
-    assert "| near-chief 1 | " in report and summary.count(" → ") == 2  # rounds 0, 1 and near-chief 1 scored
+    for stage, before, seed in (("second_dagger", "dagger_near_chief", 580_000),
+                                ("second_dagger_near_chief", "second_dagger", 585_000)):  # each from the stage before
+        entry = json.loads((out / stage / "dagger.json").read_text())
+        assert entry["policy_path"] == str(final_checkpoint(out / before)) and entry["settings"]["seed"] == seed
+    assert entry["settings"]["near_chief"] == [0.08, 5]
+    for row in ("| near-chief 1 | ", "| second 1 | ", "| second near-chief 1 | "):
+        assert row in report
+    assert summary.count(" → ") == 4  # rounds 0, 1, near-chief 1, second 1, second near-chief 1 scored
     assert json.loads((out / "lerobot_eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
     recording = json.loads((out / "dataset" / "meta" / "ilsrd_recording.json").read_text())  # the robust flags arrived
     assert recording["randomize"] and recording["dart_sigma"] == 0.05
     dagger_plants = {**recording["randomize"], "thrust_gain": [0.8, 1.0]}  # DAgger's own ranges, not the recording's
-    for stage in ("dagger", "dagger_near_chief"):
+    second_plants = {**recording["randomize"], "noise_scale": [0.0, 2.0]}
+    for stage, plants in (("dagger", dagger_plants), ("dagger_near_chief", dagger_plants),
+                          ("second_dagger", second_plants), ("second_dagger_near_chief", second_plants)):
         validation = [json.loads(line) for line in (out / stage / "validation" / "episodes.jsonl").read_text().splitlines()]
-        assert validation and all(r["env_kwargs"] == {"randomize": dagger_plants} for r in validation)
+        assert validation and all(r["env_kwargs"] == {"randomize": plants} for r in validation)
     for model in (out / "train_ilsrd" / "checkpoints" / "last" / "pretrained_model",
-                  final_checkpoint(out / "dagger_near_chief")):
+                  final_checkpoint(out / "second_dagger_near_chief")):
         config = json.loads((model / "config.json").read_text())  # κ and the features: trained, DAgger, tested
         assert config["aggregation_coeff"] == -0.3 and config["keep_out_features"] is True
         assert (config["history_steps"], config["history_encoding"]) == (2, "thrust_authority")
 
     again = demo(out)  # finished stages are skipped
-    assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 7
+    assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 9
     other = demo(out, "--seed", "7")
     assert other.returncode != 0 and "--seed (1000 there, 7 now)" in other.stderr
 
@@ -101,6 +112,8 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
     authority = parse_args(shlex.split(line.split("lerobot_ilsrd.workflows.demo", 1)[1]))
     assert (authority.dagger_randomize, authority.history_steps, authority.history_encoding,
             authority.near_chief_rounds) == (["authority"], 50, "thrust_authority", 3)
+    assert (authority.second_randomize, authority.second_dagger_rounds, authority.second_near_chief_rounds) == (
+        ["authority", "noise_scale=0:10"], 2, 1)
     assert {k: getattr(authority, k) for k in RECIPES["robust"] if k not in NO_HISTORY and k != "near_chief_rounds"} \
         == {k: getattr(robust, k) for k in RECIPES["robust"] if k not in NO_HISTORY and k != "near_chief_rounds"}
     assert str(authority.output_dir).endswith("outputs/demo-authority") and run_settings(authority)["history_steps"] == 50
@@ -115,7 +128,15 @@ def test_bad_near_chief_settings_are_refused_naming_them(capsys):
                                                       "got 0 5"),
                         (["--near-chief-rounds", "-1"], "--near-chief-rounds must be >= 0, got -1"),
                         (["--dagger-rounds", "70", "--near-chief-rounds", "1"],
-                         "reach rollout seed 570020, into the near-chief rounds' (from 570000)"),
+                         "--dagger-rounds 70 with --dagger-rollouts 20 reach rollout seed 570020, into the next stage's "
+                         "(from 570000)"),
+                        (["--second-dagger-rounds", "5", "--second-near-chief-rounds", "1"],
+                         "--second-dagger-rounds 5 with --dagger-rollouts 20 reach rollout seed 585020, into the next "
+                         "stage's (from 585000)"),
+                        (["--second-near-chief-rounds", "15"], "--second-near-chief-rounds 15 with --near-chief-rollouts "
+                                                               "200 reach rollout seed 600200, into the next stage's (from "
+                                                               "600000) or past the dagger range"),
+                        (["--second-randomize", "noise_scale=-1:2"], "--second-randomize: "),
                         (["--history-steps", "-2"], "--history-steps must be >= 0, got -2"),
                         (["--history-encoding", "authority"], "--history-encoding authority estimates from the window: "
                                                               "it needs --history-steps >= 1, got 0"),

@@ -6,7 +6,9 @@
    `lerobot-train` on those demonstrations;
 3. dagger: expert-in-the-loop rounds with `ilsrd-dagger` (scored on validation seeds), then
    (``--near-chief-rounds``) rounds that also label the learner's fast approaches on the chief
-   (`ilsrd-dagger --near-chief`, many more rollouts);
+   (`ilsrd-dagger --near-chief`, many more rollouts); then, if asked (``--second-dagger-rounds``,
+   ``--second-near-chief-rounds``), a second pass of both kinds on other plants
+   (``--second-randomize``), each stage going on from the one before's last checkpoint;
 4. lerobot-eval: the final `ilsrd` checkpoint, `--env.type=spacecraft_docking` on test seeds,
    success read at the final state (``--env.success_at_end=true``);
 5. benchmark: MPC, PID, Vanilla BC and IL-SRD with `ilsrd-benchmark` on the same test seeds;
@@ -23,11 +25,11 @@ rounds (chosen on validation seeds on 2026-12-23; over this demo's 30-minute bud
 DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
 benchmark) the nominal one. ``nominal`` (`make demo-nominal`, the demo's recipe until then) is
 the paper's setting: the MPC on the nominal plant with its own 0.1 m margin. ``authority``
-(`make demo-authority`, 2026-12-24's AN3, chosen on validation seeds, then flown on test seeds:
-the better controller where the thrust authority is in doubt, not at 10× sensor noise nor at
-nominal, see the README) is the robust recipe with a student that reads its last 50 steps'
-thrust authority (``--history-steps 50 --history-encoding thrust_authority``), DAgger's
-rollouts on the `authority` plants (``--dagger-randomize``) and three near-chief rounds.
+(`make demo-authority`, 2026-12-24's AN3N, chosen on validation seeds, see the README) is the
+robust recipe with a student that reads its last 50 steps' thrust authority (``--history-steps
+50 --history-encoding thrust_authority``), DAgger's rollouts on the `authority` plants
+(``--dagger-randomize``), three near-chief rounds, then a second pass of two DAgger rounds and
+one near-chief round with the sensor noise up to 10×.
 `--dart-sigma` adds DART noise to the expert's executed actions.
 
 Seeds (see `dataset_tools.seeds`): recording, coverage, DAgger rollouts, validation (DAgger's
@@ -63,12 +65,17 @@ from .dagger import ROUND_SEED_STRIDE, final_checkpoint
 
 REPO_ID = "local/spacecraft_docking_demo"
 STAGES_FILE = "stages.json"
-STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "dagger_near_chief", "lerobot_eval", "benchmark")
-# The near-chief rounds' rollouts start here in the dagger range, clear of the first DAgger stage's
-# (seed + ROUND_SEED_STRIDE·r + i for its rounds r), which parse_args checks.
-NEAR_CHIEF_SEED = seeds.first("dagger") + 70_000
+STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "dagger_near_chief", "second_dagger",
+          "second_dagger_near_chief", "lerobot_eval", "benchmark")
+# Each DAgger stage's first rollout seed in the dagger range (its round r rolls out seed +
+# ROUND_SEED_STRIDE·r + i), each stage's clear of the next one's, which parse_args checks.
+DAGGER_STAGE_SEEDS = {"dagger": seeds.first("dagger"), "dagger_near_chief": seeds.first("dagger") + 70_000,
+                      "second_dagger": seeds.first("dagger") + 80_000,
+                      "second_dagger_near_chief": seeds.first("dagger") + 85_000}
 # The expert, plants and κ of each recipe (None: the recorder's, or the preset's, own default).
-NO_HISTORY = {"dagger_randomize": None, "history_steps": 0, "history_encoding": "steps"}
+# The authority recipe's own settings, off (runs from before them resume without them).
+NO_HISTORY = {"dagger_randomize": None, "history_steps": 0, "history_encoding": "steps", "second_randomize": None,
+              "second_dagger_rounds": 0, "second_near_chief_rounds": 0}
 RECIPES = {
     "robust": {"expert": "mpc_privileged", "randomize": ["wide"], "dart_sigma": 0.0,
                "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0, "aggregation_coeff": -0.5,
@@ -78,7 +85,9 @@ RECIPES = {
                 "keep_out_features": False, "near_chief_rounds": 0, **NO_HISTORY},
 }
 RECIPES["authority"] = {**RECIPES["robust"], "dagger_randomize": ["authority"], "history_steps": 50,
-                        "history_encoding": "thrust_authority", "near_chief_rounds": 3}
+                        "history_encoding": "thrust_authority", "near_chief_rounds": 3,
+                        "second_randomize": ["authority", "noise_scale=0:10"], "second_dagger_rounds": 2,
+                        "second_near_chief_rounds": 1}
 # The near-chief rounds' settings, dropped from a run's settings without them (runs from before).
 NEAR_CHIEF_SETTINGS = ("near_chief_rounds", "near_chief_rollouts", "near_chief", "near_chief_label_every")
 UNSET = object()  # a recipe's flag not given on the command line
@@ -145,20 +154,50 @@ def train_command(preset: str, steps: int, dataset: Path, out: Path, args, polic
 
 def dagger_rounds(out: Path) -> list[tuple[str, dict]]:
     """(name, dagger.json entry) of every DAgger round of the demo run in `out`: the first stage's
-    from round 0, then the near-chief stage's trained rounds, if it ran (its round 0 is the first
-    stage's last checkpoint again)."""
+    from round 0, then each later stage's trained rounds, if it ran (its round 0 is the stage
+    before's last checkpoint again)."""
     rounds = [(str(r["round"]), r) for r in json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]]
-    near = out / "dagger_near_chief" / "dagger.json"
-    if near.is_file():
-        rounds += [(f"near-chief {r['round']}", r) for r in json.loads(near.read_text())["rounds"] if r["round"] > 0]
+    for stage, label in (("dagger_near_chief", "near-chief"), ("second_dagger", "second"),
+                         ("second_dagger_near_chief", "second near-chief")):
+        if (out / stage / "dagger.json").is_file():
+            rounds += [(f"{label} {r['round']}", r) for r in json.loads((out / stage / "dagger.json").read_text())["rounds"]
+                       if r["round"] > 0]
     return rounds
+
+
+def dagger_command(args, dataset: Path, policy: Path, out: Path, rounds: int, plants: list[str] | None,
+                   near_chief: bool, seed: int | None) -> list:
+    """`ilsrd-dagger` for one DAgger stage: `rounds` rounds from checkpoint `policy` on `plants`,
+    with the near-chief rounds' rollouts and labels if `near_chief`; `seed` None: its default."""
+    steps = args.episode_steps
+    sampling = (["--rollouts", args.near_chief_rollouts, "--label-every", args.near_chief_label_every, "--near-chief",
+                 *args.near_chief] if near_chief else ["--rollouts", args.dagger_rollouts, "--label-every", args.label_every])
+    return command(
+        "ilsrd-dagger", "--dataset-root", dataset, "--repo-id", REPO_ID, "--policy-path", policy, "--output-dir", out,
+        "--rounds", rounds, *sampling, "--rollout-steps", steps, "--segment-steps", args.segment_steps,
+        "--train-steps", args.dagger_train_steps, "--batch-size", args.batch_size or 64,
+        "--eval-episodes", args.validation_episodes, "--eval-steps", steps, "--decay-lr", args.dagger_decay_lr,
+        *([] if seed is None else ["--seed", seed]), "--expert", args.expert,
+        *(["--randomize", *plants] if plants else []), "--dart-sigma", args.dart_sigma,
+        "--workers", args.workers, "--num-workers", args.num_workers)
 
 
 def dagger_plants(args) -> str:
     """The plants DAgger's rounds were scored on, in words."""
     if args.dagger_randomize:
-        return f"plants drawn from the DAgger ranges ({' '.join(args.dagger_randomize)})"
-    return "plants drawn from the recording ranges" if args.randomize else "nominal plant"
+        first = f"plants drawn from the DAgger ranges ({' '.join(args.dagger_randomize)})"
+    else:
+        first = "plants drawn from the recording ranges" if args.randomize else "nominal plant"
+    return first + (f"; the second pass's from {' '.join(second_plants(args))}" if second_pass(args) else "")
+
+
+def second_pass(args) -> bool:
+    return bool(args.second_dagger_rounds or args.second_near_chief_rounds)
+
+
+def second_plants(args) -> list[str] | None:
+    """The second DAgger pass's plant ranges: its own, else the first pass's."""
+    return args.second_randomize or args.dagger_randomize or args.randomize
 
 
 def write_report(out: Path, args, stages: Stages) -> str:
@@ -209,8 +248,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
     p.add_argument("--recipe", choices=RECIPES, default="robust",
-                   help="the expert, plants, κ, the keep-out features, the near-chief rounds and the history (the eleven "
-                        "flags below, each overriding it when given)")
+                   help="the expert, plants, κ, the keep-out features, the near-chief rounds, the history and the "
+                        "second DAgger pass (the fourteen flags below, each overriding it when given)")
     p.add_argument("--expert", choices=EXPERTS, default=UNSET, help="the labeller, recording and DAgger (ilsrd-record)")
     p.add_argument("--randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
                    help="record and roll out DAgger on per-episode plants drawn from these ranges (ilsrd-record)")
@@ -239,6 +278,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="ilsrd conditions on its last K steps (lerobot-train --policy.history_steps; 0: none)")
     p.add_argument("--history-encoding", choices=HISTORY_ENCODINGS, default=UNSET,
                    help="what of that window ilsrd sees (lerobot-train --policy.history_encoding)")
+    p.add_argument("--second-dagger-rounds", type=int, default=UNSET, metavar="N",
+                   help="a second DAgger pass after the near-chief rounds: N rounds as the first ones' (0: none) ...")
+    p.add_argument("--second-near-chief-rounds", type=int, default=UNSET, metavar="N",
+                   help="... then N near-chief rounds (0: none)")
+    p.add_argument("--second-randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
+                   help="the second pass's plants (None in the recipe: the first pass's)")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
@@ -277,13 +322,15 @@ def parse_args(argv=None) -> argparse.Namespace:
                  "segment_steps", "dagger_train_steps", "validation_episodes", "test_episodes", "workers"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("seed", "episodes", "coverage_episodes", "num_workers", "near_chief_rounds", "history_steps"):
+    for name in ("seed", "episodes", "coverage_episodes", "num_workers", "near_chief_rounds", "history_steps",
+                 "second_dagger_rounds", "second_near_chief_rounds"):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.history_encoding != "steps" and not args.history_steps:
         p.error(f"--history-encoding {args.history_encoding} estimates from the window: it needs --history-steps >= 1, "
                 f"got {args.history_steps}")
-    for flag, items in (("--randomize", args.randomize), ("--dagger-randomize", args.dagger_randomize)):
+    for flag, items in (("--randomize", args.randomize), ("--dagger-randomize", args.dagger_randomize),
+                        ("--second-randomize", args.second_randomize)):
         try:
             if items:
                 parse_randomize(items)
@@ -301,10 +348,21 @@ def parse_args(argv=None) -> argparse.Namespace:
     if not (math.isfinite(braking) and braking > 0 and every >= 1 and every == int(every)):
         p.error(f"--near-chief needs BRAKING > 0 (N/kg) and an integer STEPS >= 1, got {braking:g} {every:g}")
     args.near_chief = [braking, int(every)]
-    first_rollouts = seeds.first("dagger") + ROUND_SEED_STRIDE * args.dagger_rounds + args.dagger_rollouts
-    if args.near_chief_rounds and first_rollouts > NEAR_CHIEF_SEED:
-        p.error(f"--dagger-rounds {args.dagger_rounds} with --dagger-rollouts {args.dagger_rollouts} reach rollout seed "
-                f"{first_rollouts}, into the near-chief rounds' (from {NEAR_CHIEF_SEED}); use fewer")
+    # each DAgger stage that runs: (its rounds flag, rounds, rollouts flag, rollouts), in order
+    runs = {"dagger": ("--dagger-rounds", args.dagger_rounds, "--dagger-rollouts", args.dagger_rollouts),
+            "dagger_near_chief": ("--near-chief-rounds", args.near_chief_rounds, "--near-chief-rollouts",
+                                  args.near_chief_rollouts),
+            "second_dagger": ("--second-dagger-rounds", args.second_dagger_rounds, "--dagger-rollouts",
+                              args.dagger_rollouts),
+            "second_dagger_near_chief": ("--second-near-chief-rounds", args.second_near_chief_rounds,
+                                         "--near-chief-rollouts", args.near_chief_rollouts)}
+    dagger_stages = [(stage, *runs[stage]) for stage in DAGGER_STAGE_SEEDS if runs[stage][1]]
+    ends = [*(DAGGER_STAGE_SEEDS[stage] for stage, *_ in dagger_stages[1:]), seeds.SEED_RANGES["dagger"].stop]
+    for (stage, rounds_flag, rounds, rollouts_flag, rollouts), end in zip(dagger_stages, ends):
+        reach = DAGGER_STAGE_SEEDS[stage] + ROUND_SEED_STRIDE * rounds + rollouts
+        if reach > end:
+            p.error(f"{rounds_flag} {rounds} with {rollouts_flag} {rollouts} reach rollout seed {reach}, into the "
+                    f"next stage's (from {end}) or past the dagger range; use fewer")
     if args.batch_size is not None and args.batch_size < 1:
         p.error(f"--batch-size must be >= 1, got {args.batch_size}")
     try:
@@ -322,7 +380,7 @@ def run_settings(args: argparse.Namespace) -> dict:
     for name, value in RECIPES["nominal"].items():
         if name != "expert" and settings[name] == value:
             del settings[name]
-    if not args.near_chief_rounds:
+    if not (args.near_chief_rounds or args.second_near_chief_rounds):
         for name in NEAR_CHIEF_SETTINGS:
             settings.pop(name, None)
     return settings
@@ -336,8 +394,6 @@ def main(argv=None) -> None:
     dataset = out / "dataset"
     steps = args.episode_steps
     robust = [*(["--randomize", *args.randomize] if args.randomize else []), "--dart-sigma", args.dart_sigma]
-    plants = args.dagger_randomize or args.randomize
-    dagger_robust = [*(["--randomize", *plants] if plants else []), "--dart-sigma", args.dart_sigma]
     margin = [a for flag, value in (("--expert-keep-out-margin", args.expert_keep_out_margin),
                                     ("--expert-keep-out-flank-margin", args.expert_keep_out_flank_margin))
               if value is not None for a in (flag, value)]
@@ -357,26 +413,17 @@ def main(argv=None) -> None:
                reset=out / "train_ilsrd")
     stages.run("train_vanilla_bc", train_command("vanilla_bc_cpu", args.bc_steps, dataset, out / "train_vanilla_bc",
                                                  args), reset=out / "train_vanilla_bc")
-    stages.run("dagger", command(
-        "ilsrd-dagger", "--dataset-root", dataset, "--repo-id", REPO_ID, "--policy-path",
-        out / "train_ilsrd" / FINAL_CHECKPOINT, "--output-dir", out / "dagger", "--rounds", args.dagger_rounds,
-        "--rollouts", args.dagger_rollouts, "--rollout-steps", steps, "--label-every", args.label_every,
-        "--segment-steps", args.segment_steps, "--train-steps", args.dagger_train_steps,
-        "--batch-size", args.batch_size or 64, "--eval-episodes", args.validation_episodes, "--eval-steps", steps,
-        "--decay-lr", args.dagger_decay_lr, "--expert", args.expert, *dagger_robust,
-        "--workers", args.workers, "--num-workers", args.num_workers))
-    ilsrd = final_checkpoint(out / "dagger")
-    if args.near_chief_rounds:
-        stages.run("dagger_near_chief", command(
-            "ilsrd-dagger", "--dataset-root", dataset, "--repo-id", REPO_ID, "--policy-path", ilsrd,
-            "--output-dir", out / "dagger_near_chief", "--rounds", args.near_chief_rounds,
-            "--rollouts", args.near_chief_rollouts, "--rollout-steps", steps, "--label-every", args.near_chief_label_every,
-            "--near-chief", *args.near_chief, "--segment-steps", args.segment_steps,
-            "--train-steps", args.dagger_train_steps, "--batch-size", args.batch_size or 64,
-            "--eval-episodes", args.validation_episodes, "--eval-steps", steps, "--decay-lr", args.dagger_decay_lr,
-            "--seed", NEAR_CHIEF_SEED, "--expert", args.expert, *dagger_robust,
-            "--workers", args.workers, "--num-workers", args.num_workers))
-        ilsrd = final_checkpoint(out / "dagger_near_chief")
+    ilsrd = out / "train_ilsrd" / FINAL_CHECKPOINT
+    first_plants, later_plants = args.dagger_randomize or args.randomize, second_plants(args)
+    for stage, rounds, plants, near_chief in (
+            ("dagger", args.dagger_rounds, first_plants, False),
+            ("dagger_near_chief", args.near_chief_rounds, first_plants, True),
+            ("second_dagger", args.second_dagger_rounds, later_plants, False),
+            ("second_dagger_near_chief", args.second_near_chief_rounds, later_plants, True)):
+        if rounds:
+            stages.run(stage, dagger_command(args, dataset, ilsrd, out / stage, rounds, plants, near_chief,
+                                             seed=None if stage == "dagger" else DAGGER_STAGE_SEEDS[stage]))
+            ilsrd = final_checkpoint(out / stage)
     bc = out / "train_vanilla_bc" / FINAL_CHECKPOINT
     stages.run("lerobot_eval", command(
         "lerobot-eval", f"--policy.path={ilsrd}", "--env.type=spacecraft_docking", f"--env.episode_length={steps}",
