@@ -82,7 +82,7 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
     import shlex
     from pathlib import Path
 
-    from lerobot_ilsrd.workflows.demo import NO_HISTORY, RECIPES, parse_args, run_settings
+    from lerobot_ilsrd.workflows.demo import AUTHORITY_OFF, RECIPES, parse_args, run_settings
 
     robust = parse_args([])
     assert (robust.randomize, robust.expert, robust.dart_sigma) == (["wide"], "mpc_privileged", 0.0)
@@ -101,7 +101,7 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
     assert {k: getattr(nominal, k) for k in RECIPES["nominal"]} == {
         "expert": "mpc", "randomize": None, "dart_sigma": 0.0, "expert_keep_out_margin": None,
         "expert_keep_out_flank_margin": None, "aggregation_coeff": None, "keep_out_features": False,
-        "near_chief_rounds": 0, **NO_HISTORY}
+        "near_chief_rounds": 0, **AUTHORITY_OFF}
     assert not set(run_settings(nominal)) & {"recipe", "randomize", "dart_sigma", "expert_keep_out_margin",
                                               "expert_keep_out_flank_margin", "aggregation_coeff", "keep_out_features",
                                               "near_chief_rounds", "near_chief_rollouts", "near_chief"} \
@@ -114,8 +114,8 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
             authority.near_chief_rounds) == (["authority"], 50, "thrust_authority", 3)
     assert (authority.second_randomize, authority.second_dagger_rounds, authority.second_near_chief_rounds) == (
         ["authority", "noise_scale=0:10"], 2, 1)
-    assert {k: getattr(authority, k) for k in RECIPES["robust"] if k not in NO_HISTORY and k != "near_chief_rounds"} \
-        == {k: getattr(robust, k) for k in RECIPES["robust"] if k not in NO_HISTORY and k != "near_chief_rounds"}
+    assert {k: getattr(authority, k) for k in RECIPES["robust"] if k not in AUTHORITY_OFF and k != "near_chief_rounds"} \
+        == {k: getattr(robust, k) for k in RECIPES["robust"] if k not in AUTHORITY_OFF and k != "near_chief_rounds"}
     assert str(authority.output_dir).endswith("outputs/demo-authority") and run_settings(authority)["history_steps"] == 50
 
 

@@ -72,17 +72,17 @@ STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "dagger_near_ch
 DAGGER_STAGE_SEEDS = {"dagger": seeds.first("dagger"), "dagger_near_chief": seeds.first("dagger") + 70_000,
                       "second_dagger": seeds.first("dagger") + 80_000,
                       "second_dagger_near_chief": seeds.first("dagger") + 85_000}
-# The expert, plants and κ of each recipe (None: the recorder's, or the preset's, own default).
 # The authority recipe's own settings, off (runs from before them resume without them).
-NO_HISTORY = {"dagger_randomize": None, "history_steps": 0, "history_encoding": "steps", "second_randomize": None,
-              "second_dagger_rounds": 0, "second_near_chief_rounds": 0}
+AUTHORITY_OFF = {"dagger_randomize": None, "history_steps": 0, "history_encoding": "steps", "second_randomize": None,
+                 "second_dagger_rounds": 0, "second_near_chief_rounds": 0}
+# The expert, plants and κ of each recipe (None: the recorder's, or the preset's, own default).
 RECIPES = {
     "robust": {"expert": "mpc_privileged", "randomize": ["wide"], "dart_sigma": 0.0,
                "expert_keep_out_margin": 0.3, "expert_keep_out_flank_margin": 1.0, "aggregation_coeff": -0.5,
-               "keep_out_features": False, "near_chief_rounds": 0, **NO_HISTORY},
+               "keep_out_features": False, "near_chief_rounds": 0, **AUTHORITY_OFF},
     "nominal": {"expert": "mpc", "randomize": None, "dart_sigma": 0.0,
                 "expert_keep_out_margin": None, "expert_keep_out_flank_margin": None, "aggregation_coeff": None,
-                "keep_out_features": False, "near_chief_rounds": 0, **NO_HISTORY},
+                "keep_out_features": False, "near_chief_rounds": 0, **AUTHORITY_OFF},
 }
 RECIPES["authority"] = {**RECIPES["robust"], "dagger_randomize": ["authority"], "history_steps": 50,
                         "history_encoding": "thrust_authority", "near_chief_rounds": 3,
