@@ -12,9 +12,13 @@ from types import SimpleNamespace
 
 # Every LeRobotDataset load converts its parquet files into an Arrow copy in the `datasets` cache
 # (~/.cache/huggingface/datasets by default) and never removes it: a test run's loads go to a
-# directory of their own, set before `datasets` is imported and removed when the run ends.
-os.environ["HF_DATASETS_CACHE"] = tempfile.mkdtemp(prefix="ilsrd-tests-hf-datasets-")
-atexit.register(shutil.rmtree, os.environ["HF_DATASETS_CACHE"], ignore_errors=True)
+# directory of their own, set before `datasets` is imported, made by the first process that imports
+# this file (pytest, or xdist's controller) and removed when it ends; the processes it starts
+# (xdist workers, CLIs, Ray workers) inherit it.
+if "ILSRD_TESTS_DATASETS_CACHE" not in os.environ:
+    os.environ["ILSRD_TESTS_DATASETS_CACHE"] = tempfile.mkdtemp(prefix="ilsrd-tests-hf-datasets-")
+    atexit.register(shutil.rmtree, os.environ["ILSRD_TESTS_DATASETS_CACHE"], ignore_errors=True)
+os.environ["HF_DATASETS_CACHE"] = os.environ["ILSRD_TESTS_DATASETS_CACHE"]
 
 import pytest  # noqa: E402
 
