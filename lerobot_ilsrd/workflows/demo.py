@@ -273,7 +273,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "0: none (make demo-robust: 2)")
     p.add_argument("--dagger-randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
                    help="DAgger's rollouts, labels and per-round score on plants drawn from these ranges instead "
-                        "(ilsrd-dagger --randomize; None in the recipe: the recording's)")
+                        "(ilsrd-dagger --randomize; unset: the recording's; the authority recipe: authority)")
     p.add_argument("--history-steps", type=int, default=UNSET, metavar="K",
                    help="ilsrd conditions on its last K steps (lerobot-train --policy.history_steps; 0: none)")
     p.add_argument("--history-encoding", choices=HISTORY_ENCODINGS, default=UNSET,
@@ -283,7 +283,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--second-near-chief-rounds", type=int, default=UNSET, metavar="N",
                    help="... then N near-chief rounds (0: none)")
     p.add_argument("--second-randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
-                   help="the second pass's plants (None in the recipe: the first pass's)")
+                   help="the second pass's plants (unset: the first pass's; the authority recipe: authority "
+                        "noise_scale=0:10)")
     p.add_argument("--episodes", type=int, default=30, help="MPC demonstrations from the paper's starts")
     p.add_argument("--coverage-episodes", type=int, default=400, help="short coverage episodes")
     p.add_argument("--episode-steps", type=int, default=EPISODE_STEPS)
