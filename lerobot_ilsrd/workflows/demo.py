@@ -52,6 +52,7 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import NamedTuple
 
 from ..dataset_tools import seeds
 from ..dataset_tools.provenance import write_atomic
@@ -65,13 +66,30 @@ from .dagger import ROUND_SEED_STRIDE, final_checkpoint
 
 REPO_ID = "local/spacecraft_docking_demo"
 STAGES_FILE = "stages.json"
-STAGES = ("record", "train_ilsrd", "train_vanilla_bc", "dagger", "dagger_near_chief", "second_dagger",
-          "second_dagger_near_chief", "lerobot_eval", "benchmark")
-# Each DAgger stage's first rollout seed in the dagger range (its round r rolls out seed +
-# ROUND_SEED_STRIDE·r + i), each stage's clear of the next one's, which parse_args checks.
-DAGGER_STAGE_SEEDS = {"dagger": seeds.first("dagger"), "dagger_near_chief": seeds.first("dagger") + 70_000,
-                      "second_dagger": seeds.first("dagger") + 80_000,
-                      "second_dagger_near_chief": seeds.first("dagger") + 85_000}
+
+
+class DaggerStage(NamedTuple):
+    """One DAgger stage of the demo: its rounds flag (an args attribute), its first rollout seed in
+    the dagger range (round r rolls out seed + ROUND_SEED_STRIDE·r + i; each stage's clear of the
+    next one's, which parse_args checks), near-chief rounds or plain ones, second pass or first,
+    and its rounds' label in the report."""
+
+    rounds: str
+    seed: int
+    near_chief: bool
+    second: bool
+    label: str
+
+
+# In the order they run, each from the one before's last checkpoint.
+DAGGER_STAGES = {
+    "dagger": DaggerStage("dagger_rounds", seeds.first("dagger"), False, False, ""),
+    "dagger_near_chief": DaggerStage("near_chief_rounds", seeds.first("dagger") + 70_000, True, False, "near-chief "),
+    "second_dagger": DaggerStage("second_dagger_rounds", seeds.first("dagger") + 80_000, False, True, "second "),
+    "second_dagger_near_chief": DaggerStage("second_near_chief_rounds", seeds.first("dagger") + 85_000, True, True,
+                                            "second near-chief "),
+}
+STAGES = ("record", "train_ilsrd", "train_vanilla_bc", *DAGGER_STAGES, "lerobot_eval", "benchmark")
 # The authority recipe's own settings, off (runs from before them resume without them).
 AUTHORITY_OFF = {"dagger_randomize": None, "history_steps": 0, "history_encoding": "steps", "second_randomize": None,
                  "second_dagger_rounds": 0, "second_near_chief_rounds": 0}
@@ -156,28 +174,39 @@ def dagger_rounds(out: Path) -> list[tuple[str, dict]]:
     """(name, dagger.json entry) of every DAgger round of the demo run in `out`: the first stage's
     from round 0, then each later stage's trained rounds, if it ran (its round 0 is the stage
     before's last checkpoint again)."""
-    rounds = [(str(r["round"]), r) for r in json.loads((out / "dagger" / "dagger.json").read_text())["rounds"]]
-    for stage, label in (("dagger_near_chief", "near-chief"), ("second_dagger", "second"),
-                         ("second_dagger_near_chief", "second near-chief")):
-        if (out / stage / "dagger.json").is_file():
-            rounds += [(f"{label} {r['round']}", r) for r in json.loads((out / stage / "dagger.json").read_text())["rounds"]
-                       if r["round"] > 0]
+    rounds = []
+    for name, stage in DAGGER_STAGES.items():
+        if (out / name / "dagger.json").is_file():
+            rounds += [(f"{stage.label}{r['round']}", r) for r in json.loads((out / name / "dagger.json").read_text())["rounds"]
+                       if r["round"] > 0 or name == "dagger"]
     return rounds
 
 
-def dagger_command(args, dataset: Path, policy: Path, out: Path, rounds: int, plants: list[str] | None,
-                   near_chief: bool, seed: int | None) -> list:
-    """`ilsrd-dagger` for one DAgger stage: `rounds` rounds from checkpoint `policy` on `plants`,
-    with the near-chief rounds' rollouts and labels if `near_chief`; `seed` None: its default."""
-    steps = args.episode_steps
-    sampling = (["--rollouts", args.near_chief_rollouts, "--label-every", args.near_chief_label_every, "--near-chief",
-                 *args.near_chief] if near_chief else ["--rollouts", args.dagger_rollouts, "--label-every", args.label_every])
+def stage_rollouts(args, stage: DaggerStage) -> int:
+    return args.near_chief_rollouts if stage.near_chief else args.dagger_rollouts
+
+
+def stage_plants(args, stage: DaggerStage) -> list[str] | None:
+    """A DAgger stage's plant ranges: the second pass's own, else the first pass's (``--dagger-randomize``,
+    else the recording's)."""
+    first = args.dagger_randomize or args.randomize
+    return (args.second_randomize or first) if stage.second else first
+
+
+def dagger_command(args, dataset: Path, policy: Path, out: Path, name: str) -> list:
+    """`ilsrd-dagger` for DAgger stage `name` from checkpoint `policy` into `out`; the first stage
+    rolls out from ilsrd-dagger's own default seed."""
+    stage, steps = DAGGER_STAGES[name], args.episode_steps
+    sampling = (["--label-every", args.near_chief_label_every, "--near-chief", *args.near_chief] if stage.near_chief
+                else ["--label-every", args.label_every])
+    plants = stage_plants(args, stage)
     return command(
         "ilsrd-dagger", "--dataset-root", dataset, "--repo-id", REPO_ID, "--policy-path", policy, "--output-dir", out,
-        "--rounds", rounds, *sampling, "--rollout-steps", steps, "--segment-steps", args.segment_steps,
+        "--rounds", getattr(args, stage.rounds), "--rollouts", stage_rollouts(args, stage), *sampling,
+        "--rollout-steps", steps, "--segment-steps", args.segment_steps,
         "--train-steps", args.dagger_train_steps, "--batch-size", args.batch_size or 64,
         "--eval-episodes", args.validation_episodes, "--eval-steps", steps, "--decay-lr", args.dagger_decay_lr,
-        *([] if seed is None else ["--seed", seed]), "--expert", args.expert,
+        *([] if name == "dagger" else ["--seed", stage.seed]), "--expert", args.expert,
         *(["--randomize", *plants] if plants else []), "--dart-sigma", args.dart_sigma,
         "--workers", args.workers, "--num-workers", args.num_workers)
 
@@ -188,16 +217,10 @@ def dagger_plants(args) -> str:
         first = f"plants drawn from the DAgger ranges ({' '.join(args.dagger_randomize)})"
     else:
         first = "plants drawn from the recording ranges" if args.randomize else "nominal plant"
-    return first + (f"; the second pass's from {' '.join(second_plants(args))}" if second_pass(args) else "")
-
-
-def second_pass(args) -> bool:
-    return bool(args.second_dagger_rounds or args.second_near_chief_rounds)
-
-
-def second_plants(args) -> list[str] | None:
-    """The second DAgger pass's plant ranges: its own, else the first pass's."""
-    return args.second_randomize or args.dagger_randomize or args.randomize
+    second = DAGGER_STAGES["second_dagger"]
+    if args.second_dagger_rounds or args.second_near_chief_rounds:
+        first += f"; the second pass's from {' '.join(stage_plants(args, second))}"
+    return first
 
 
 def write_report(out: Path, args, stages: Stages) -> str:
@@ -349,21 +372,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     if not (math.isfinite(braking) and braking > 0 and every >= 1 and every == int(every)):
         p.error(f"--near-chief needs BRAKING > 0 (N/kg) and an integer STEPS >= 1, got {braking:g} {every:g}")
     args.near_chief = [braking, int(every)]
-    # each DAgger stage that runs: (its rounds flag, rounds, rollouts flag, rollouts), in order
-    runs = {"dagger": ("--dagger-rounds", args.dagger_rounds, "--dagger-rollouts", args.dagger_rollouts),
-            "dagger_near_chief": ("--near-chief-rounds", args.near_chief_rounds, "--near-chief-rollouts",
-                                  args.near_chief_rollouts),
-            "second_dagger": ("--second-dagger-rounds", args.second_dagger_rounds, "--dagger-rollouts",
-                              args.dagger_rollouts),
-            "second_dagger_near_chief": ("--second-near-chief-rounds", args.second_near_chief_rounds,
-                                         "--near-chief-rollouts", args.near_chief_rollouts)}
-    dagger_stages = [(stage, *runs[stage]) for stage in DAGGER_STAGE_SEEDS if runs[stage][1]]
-    ends = [*(DAGGER_STAGE_SEEDS[stage] for stage, *_ in dagger_stages[1:]), seeds.SEED_RANGES["dagger"].stop]
-    for (stage, rounds_flag, rounds, rollouts_flag, rollouts), end in zip(dagger_stages, ends):
-        reach = DAGGER_STAGE_SEEDS[stage] + ROUND_SEED_STRIDE * rounds + rollouts
-        if reach > end:
-            p.error(f"{rounds_flag} {rounds} with {rollouts_flag} {rollouts} reach rollout seed {reach}, into the "
-                    f"next stage's (from {end}) or past the dagger range; use fewer")
+    running = [stage for stage in DAGGER_STAGES.values() if getattr(args, stage.rounds)]
+    ends = [*(stage.seed for stage in running[1:]), seeds.SEED_RANGES["dagger"].stop]
+    for stage, end in zip(running, ends):
+        rounds, rollouts = getattr(args, stage.rounds), stage_rollouts(args, stage)
+        if (reach := stage.seed + ROUND_SEED_STRIDE * rounds + rollouts) > end:
+            rollouts_flag = "--near-chief-rollouts" if stage.near_chief else "--dagger-rollouts"
+            p.error(f"--{stage.rounds.replace('_', '-')} {rounds} with {rollouts_flag} {rollouts} reach rollout seed "
+                    f"{reach}, into the next stage's (from {end}) or past the dagger range; use fewer")
     if args.batch_size is not None and args.batch_size < 1:
         p.error(f"--batch-size must be >= 1, got {args.batch_size}")
     try:
@@ -415,16 +431,10 @@ def main(argv=None) -> None:
     stages.run("train_vanilla_bc", train_command("vanilla_bc_cpu", args.bc_steps, dataset, out / "train_vanilla_bc",
                                                  args), reset=out / "train_vanilla_bc")
     ilsrd = out / "train_ilsrd" / FINAL_CHECKPOINT
-    first_plants, later_plants = args.dagger_randomize or args.randomize, second_plants(args)
-    for stage, rounds, plants, near_chief in (
-            ("dagger", args.dagger_rounds, first_plants, False),
-            ("dagger_near_chief", args.near_chief_rounds, first_plants, True),
-            ("second_dagger", args.second_dagger_rounds, later_plants, False),
-            ("second_dagger_near_chief", args.second_near_chief_rounds, later_plants, True)):
-        if rounds:
-            stages.run(stage, dagger_command(args, dataset, ilsrd, out / stage, rounds, plants, near_chief,
-                                             seed=None if stage == "dagger" else DAGGER_STAGE_SEEDS[stage]))
-            ilsrd = final_checkpoint(out / stage)
+    for name, stage in DAGGER_STAGES.items():
+        if getattr(args, stage.rounds):
+            stages.run(name, dagger_command(args, dataset, ilsrd, out / name, name))
+            ilsrd = final_checkpoint(out / name)
     bc = out / "train_vanilla_bc" / FINAL_CHECKPOINT
     stages.run("lerobot_eval", command(
         "lerobot-eval", f"--policy.path={ilsrd}", "--env.type=spacecraft_docking", f"--env.episode_length={steps}",
