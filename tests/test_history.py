@@ -301,6 +301,65 @@ def test_the_authority_estimate_recovers_the_true_plants_gain_per_axis(mismatch,
     assert not policy.authority_estimate(pads, now).any()
 
 
+def authority_estimate_of(policy, observed: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """1 + the policy's authority estimate (6,) over a window of observed states (k + 1, 13) and the commands (k, 6)."""
+    norm_state = lambda x: (torch.tensor(x, dtype=torch.float32) - policy.state_mean) / (policy.state_std + 1e-8)  # noqa: E731
+    past, now = norm_state(observed[:-1]).unsqueeze(0), norm_state(observed[-1:])
+    k = len(actions)
+    history = policy.history_input(past, policy._norm_action(torch.tensor(actions, dtype=torch.float32)).unsqueeze(0),
+                                   torch.zeros(1, k, dtype=torch.bool), now)
+    return 1 + policy.authority_estimate(history, now)[0].numpy()
+
+
+@pytest.mark.parametrize("scale", [0.0, 1.0, 10.0, 30.0])
+def test_the_noise_level_reads_the_windows_sensor_noise(scale):
+    """The oracle: readings of a known plant with Gaussian noise scale × SENSOR_NOISE_STD give a
+    position residual variance scale² × 2σ² (two readings; the velocity noise adds dt²σ_v², 1e-4 of
+    it): `noise_level` is scale² within sampling error over 400 pairs, and 1 (its floor) at and
+    below the nominal noise."""
+    from lerobot_ilsrd.envs import dynamics as dyn
+    from lerobot_ilsrd.envs.task import SENSOR_NOISE_STD
+
+    policy = ILSRDPolicy(config(history_steps=400, history_encoding="authority", authority_noise_estimate=True),
+                         dataset_stats=STATS)
+    states, actions = window_on(policy.nominal_plant, 400)
+    observed = states + scale * np.array(SENSOR_NOISE_STD) * np.random.default_rng(1).standard_normal(states.shape)
+    predicted = dyn.Plant(policy.nominal_plant, 0.1).step_batch(observed[:-1], actions)
+    residual = torch.tensor(observed[1:, :3] - predicted[:, :3]).unsqueeze(0)
+    level = policy.noise_level(residual, torch.ones(1, 400, 1, dtype=torch.float64)).item()
+    assert level == pytest.approx(max(scale ** 2, 1.0), rel=0.2)
+    assert policy.noise_level(residual, torch.zeros(1, 400, 1, dtype=torch.float64)).item() == 1.0  # no pair: the floor
+
+
+def test_with_the_noise_estimate_commands_that_answer_sensor_noise_do_not_bias_the_authority():
+    """The closed-loop bias the estimate removes: a PD hold at the port on readings with 10× the
+    nominal noise commands against the noise, so the residual of the next reading correlates with the
+    command and the nominal prior lets the estimate read a stronger plant than the true nominal one
+    (ĝ > 1.1 on every thrust axis); weighted by the window's noise the prior keeps it at 1 (± 0.05),
+    while on a weak plant under large commands (g = 0.5) both read the same."""
+    from lerobot_ilsrd.envs import dynamics as dyn
+    from lerobot_ilsrd.envs.task import SENSOR_NOISE_STD, TASK
+
+    k = 50
+    fixed, adaptive = (ILSRDPolicy(config(history_steps=k, history_encoding="authority", authority_noise_estimate=on),
+                                   dataset_stats=STATS) for on in (False, True))
+    plant, rng = dyn.Plant(fixed.nominal_plant, 0.1), np.random.default_rng(2)
+    port, std = np.array(TASK.target_position), 10 * np.array(SENSOR_NOISE_STD)
+    state = np.r_[port, [0.0] * 3, TASK.target_quaternion, [0.0] * 3]
+    observed, actions = [state + std * rng.standard_normal(13)], []
+    for _ in range(k):
+        o = observed[-1]
+        actions.append(np.r_[np.clip(-0.05 * (o[:3] - port) - 0.5 * o[3:6], -0.2, 0.2), [0.0] * 3])
+        state = plant.step(state, actions[-1])
+        observed.append(state + std * rng.standard_normal(13))
+    observed, actions = np.array(observed), np.array(actions)
+    assert (authority_estimate_of(fixed, observed, actions)[:3] > 1.1).all()
+    assert np.abs(authority_estimate_of(adaptive, observed, actions)[:3] - 1).max() <= 0.05
+    weak_states, weak_actions = window_on(dyn.Mismatch(thrust_gain=0.5).params(fixed.nominal_plant), k)
+    assert np.allclose(authority_estimate_of(fixed, weak_states, weak_actions),
+                       authority_estimate_of(adaptive, weak_states, weak_actions))
+
+
 def test_a_bad_history_encoding_is_refused_naming_the_field():
     with pytest.raises(ConfigFieldError, match="history_encoding must be one of"):
         config(history_steps=2, history_encoding="raw")
@@ -312,6 +371,8 @@ def test_a_bad_history_encoding_is_refused_naming_the_field():
         config(history_encoding="thrust_authority")
     with pytest.raises(ConfigFieldError, match="authority_prior_std"):
         config(history_steps=2, history_encoding="authority", authority_prior_std=0)
+    with pytest.raises(ConfigFieldError, match="authority_noise_estimate"):
+        config(history_steps=2, history_encoding="authority", authority_noise_estimate="yes")
 
 
 def test_the_authority_check_finds_each_recorded_plant(tmp_path, capsys):

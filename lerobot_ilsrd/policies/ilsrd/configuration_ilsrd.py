@@ -90,7 +90,11 @@ class ILSRDConfig(PreTrainedConfig):
         the nominal one without handing the network its past commands. It needs the actions
         executed in the window (history_actions, no DART), so `ilsrd-dagger` gives its segments no
         lead-in (the lead-in's actions are the expert's labels, not what was flown).
-        "thrust_authority": its 3 velocity components alone.
+        "thrust_authority": its 3 velocity components alone. authority_noise_estimate: weigh the
+        prior by the sensor noise the window shows rather than the nominal one (its variance
+        over the nominal, ≥ 1, from the position readings' one-step residuals against the nominal
+        model, which the authority barely moves), as at k× noise the commands that answer it
+        bias ĝ upwards: at 10× to ~1.4 at the hold, at 30× to the clip.
     State embedding: multiscale_features adds saturating features of the error to the docking
         target at feature_scale_factors × the docking tolerances (see `StateEncoder`);
         keep_out_features adds three of the chief: the gap to its keep-out sphere
@@ -109,6 +113,7 @@ class ILSRDConfig(PreTrainedConfig):
     history_actions: bool = True
     history_encoding: str = "steps"
     authority_prior_std: float = 0.1
+    authority_noise_estimate: bool = False
     chunk_size: int = 20
     chunk_stride: int = 5
     n_action_steps: int | None = None
@@ -194,7 +199,7 @@ class ILSRDConfig(PreTrainedConfig):
         checks.choice("history_encoding", self.history_encoding, HISTORY_ENCODINGS)
         checks.positive("authority_prior_std", self.authority_prior_std)
         for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "keep_out_features",
-                     "pre_norm", "use_vae", "history_actions"):
+                     "pre_norm", "use_vae", "history_actions", "authority_noise_estimate"):
             checks.boolean(name, getattr(self, name))
         if self.history_encoding != "steps" and not (self.history_steps and self.history_actions is True):
             raise ValueError(f"history_encoding {self.history_encoding!r} estimates from the past actions: it needs history_steps >= 1 "

@@ -244,9 +244,11 @@ class ILSRDPolicy(PreTrainedPolicy):
         self.mean_motion = dyn.mean_motion(config.orbit_radius)
         inertia = torch.diag(torch.tensor(config.inertia, dtype=torch.float64))
         self.nominal_plant = dyn.PlantParams.create(self.mean_motion, inertia.tolist())  # for authority_estimate
-        noise = torch.tensor(SENSOR_NOISE_STD, dtype=torch.float64)[RESPONSE]
+        noise = torch.tensor(SENSOR_NOISE_STD, dtype=torch.float64)
         # Least-squares prior weight: a one-step residual's noise variance (two readings) over the prior's.
-        self.register_buffer("authority_prior", 2 * noise ** 2 / config.authority_prior_std ** 2, persistent=False)
+        self.register_buffer("authority_prior", 2 * noise[RESPONSE] ** 2 / config.authority_prior_std ** 2,
+                             persistent=False)
+        self.register_buffer("position_residual_var", 2 * noise[:3] ** 2, persistent=False)
         self.ensembler = ACTTemporalEnsembler(config.kappa, config.horizon) if config.temporal_aggregation else None
         self.reset()
 
@@ -343,7 +345,8 @@ class ILSRDPolicy(PreTrainedPolicy):
         true thrust gain g / mass factor m gives ĝ = g/m on the velocity; inertia factor f gives
         1/f on the body rate. In closed loop a command that answers sensor noise correlates with
         that noise in r, which biases ĝ where the commands are that small; the prior's weight
-        holds such windows near 1."""
+        holds such windows near 1 — with authority_noise_estimate, times `noise_level` of the
+        window, so it holds them at any noise."""
         valid = (history[..., -1] == 0).unsqueeze(-1).double()  # a pair is valid where its first step is
         past = self._unnorm_state(history[..., :dyn.STATE_DIM] + state.unsqueeze(1)).double()
         after = torch.cat([past[:, 1:], self._unnorm_state(state).double().unsqueeze(1)], dim=1)
@@ -351,13 +354,26 @@ class ILSRDPolicy(PreTrainedPolicy):
 
         def step(u: Tensor) -> Tensor:
             out = dyn.rk4_step(tuple(past.unbind(-1)), tuple(u.unbind(-1)), self.nominal_plant, self.config.dt)
-            return torch.stack(out, dim=-1)[..., RESPONSE]
+            return torch.stack(out, dim=-1)
 
-        free = step(torch.zeros_like(action))
-        response, residual = step(action) - free, after[..., RESPONSE] - free
+        free, commanded = step(torch.zeros_like(action)), step(action)
+        response, residual = commanded[..., RESPONSE] - free[..., RESPONSE], after[..., RESPONSE] - free[..., RESPONSE]
         prior = self.authority_prior
+        if self.config.authority_noise_estimate:
+            prior = prior * self.noise_level(after[..., :3] - commanded[..., :3], valid)
         gain = ((valid * response * residual).sum(1) + prior) / ((valid * response ** 2).sum(1) + prior)
         return (gain - 1).clamp(-1.0, 2.0).to(state.dtype)
+
+    def noise_level(self, position_residual: Tensor, valid: Tensor) -> Tensor:
+        """The window's sensor-noise variance over the nominal (B, 1), at least 1: the mean of
+        the valid pairs' squared one-step position residuals (m², (B, k, 3): reading less the
+        nominal model's prediction from the previous reading under the command) over their
+        nominal variance, 2·SENSOR_NOISE_STD² (two readings). A command moves the position by
+        ½·a·dt² in a step (≤ 1e-3 m at the thrust limit), so an authority error barely shows in it
+        while the nominal noise's residual is 1.4e-2 m."""
+        ratio = (valid * position_residual ** 2 / self.position_residual_var).sum((1, 2))
+        pairs = (3 * valid.sum((1, 2))).clamp_min(1.0)
+        return (ratio / pairs).clamp_min(1.0).unsqueeze(-1)
 
     def _network_history(self, history: Tensor | None, state: Tensor) -> Tensor | None:
         """What the network's history token embeds: the history input, or (components of) its authority estimate."""
