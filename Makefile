@@ -32,7 +32,8 @@ demo-robust: install
 	$(PY) -m lerobot_ilsrd.workflows.demo --near-chief-rounds 2 --output-dir outputs/demo-robust
 
 # The robust recipe with an authority-reading student (50 steps), DAgger on the `authority` plants, three
-# near-chief rounds, then 2 DAgger + 1 near-chief round with noise to 10x (AN3N, 2026-12-24; see the README).
+# near-chief rounds, then 2 DAgger + 1 near-chief round with noise to 10x, the authority estimate's prior
+# weighed by the sensor noise (AN3E, 2026-12-24; see the README).
 demo-authority: install
 	$(PY) -m lerobot_ilsrd.workflows.demo --recipe authority --output-dir outputs/demo-authority
 

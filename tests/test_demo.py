@@ -12,6 +12,7 @@ from lerobot_ilsrd.workflows.dagger import final_checkpoint
 
 TINY = ["--recipe", "nominal", "--expert", "pd", "--randomize", "mild", "--dart-sigma", "0.05", "--aggregation-coeff", "-0.3", "--keep-out-features",
         "--dagger-randomize", "mild", "thrust_gain=0.8:1.0", "--history-steps", "2", "--history-encoding", "thrust_authority",
+        "--authority-noise-estimate",
         "--episodes", "1", "--coverage-episodes", "2", "--episode-steps", "30",
         "--coverage-steps", "10", "--ilsrd-steps", "2", "--bc-steps", "2", "--batch-size", "4", "--dagger-rounds", "1",
         "--dagger-rollouts", "1", "--label-every", "15", "--segment-steps", "5", "--dagger-train-steps", "2",
@@ -67,7 +68,8 @@ def test_tiny_demo_runs_every_stage_resumes_and_refuses_other_settings(tmp_path)
                   final_checkpoint(out / "second_dagger_near_chief")):
         config = json.loads((model / "config.json").read_text())  # κ and the features: trained, DAgger, tested
         assert config["aggregation_coeff"] == -0.3 and config["keep_out_features"] is True
-        assert (config["history_steps"], config["history_encoding"]) == (2, "thrust_authority")
+        assert (config["history_steps"], config["history_encoding"], config["authority_noise_estimate"]) == (
+            2, "thrust_authority", True)
 
     again = demo(out)  # finished stages are skipped
     assert again.returncode == 0 and again.stdout.count("done in an earlier run") == 9
@@ -112,8 +114,9 @@ def test_the_demo_flies_the_robust_recipe_and_make_demo_nominal_the_paper_settin
     authority = parse_args(shlex.split(line.split("lerobot_ilsrd.workflows.demo", 1)[1]))
     assert (authority.dagger_randomize, authority.history_steps, authority.history_encoding,
             authority.near_chief_rounds) == (["authority"], 50, "thrust_authority", 3)
-    assert (authority.second_randomize, authority.second_dagger_rounds, authority.second_near_chief_rounds) == (
-        ["authority", "noise_scale=0:10"], 2, 1)
+    assert (authority.second_randomize, authority.second_dagger_rounds, authority.second_near_chief_rounds,
+            authority.authority_noise_estimate) == (["authority", "noise_scale=0:10"], 2, 1, True)
+    assert robust.authority_noise_estimate is False and "authority_noise_estimate" not in run_settings(robust)
     assert {k: getattr(authority, k) for k in RECIPES["robust"] if k not in AUTHORITY_OFF and k != "near_chief_rounds"} \
         == {k: getattr(robust, k) for k in RECIPES["robust"] if k not in AUTHORITY_OFF and k != "near_chief_rounds"}
     assert str(authority.output_dir).endswith("outputs/demo-authority") and run_settings(authority)["history_steps"] == 50

@@ -25,11 +25,13 @@ rounds (chosen on validation seeds on 2026-12-23; over this demo's 30-minute bud
 DAgger's per-round score flies those plants too, and the test stages (lerobot-eval, the
 benchmark) the nominal one. ``nominal`` (`make demo-nominal`, the demo's recipe until then) is
 the paper's setting: the MPC on the nominal plant with its own 0.1 m margin. ``authority``
-(`make demo-authority`, 2026-12-24's AN3N, chosen on validation seeds, see the README) is the
+(`make demo-authority`, 2026-12-24's AN3E, chosen on validation seeds, see the README) is the
 robust recipe with a student that reads its last 50 steps' thrust authority (``--history-steps
-50 --history-encoding thrust_authority``), DAgger's rollouts on the `authority` plants
-(``--dagger-randomize``), three near-chief rounds, then a second pass of two DAgger rounds and
-one near-chief round with the sensor noise up to 10×.
+50 --history-encoding thrust_authority``) with the estimate's prior weighed by the window's sensor
+noise (``--authority-noise-estimate``; AN3E had it from its second pass on, the recipe from its
+first training), DAgger's rollouts on the `authority` plants (``--dagger-randomize``), three
+near-chief rounds, then a second pass of two DAgger rounds and one near-chief round with the
+sensor noise up to 10×.
 `--dart-sigma` adds DART noise to the expert's executed actions.
 
 Seeds (see `dataset_tools.seeds`): recording, coverage, DAgger rollouts, validation (DAgger's
@@ -92,7 +94,7 @@ DAGGER_STAGES = {
 STAGES = ("record", "train_ilsrd", "train_vanilla_bc", *DAGGER_STAGES, "lerobot_eval", "benchmark")
 # The authority recipe's own settings, off (runs from before them resume without them).
 AUTHORITY_OFF = {"dagger_randomize": None, "history_steps": 0, "history_encoding": "steps", "second_randomize": None,
-                 "second_dagger_rounds": 0, "second_near_chief_rounds": 0}
+                 "second_dagger_rounds": 0, "second_near_chief_rounds": 0, "authority_noise_estimate": False}
 # The expert, plants and κ of each recipe (None: the recorder's, or the preset's, own default).
 RECIPES = {
     "robust": {"expert": "mpc_privileged", "randomize": ["wide"], "dart_sigma": 0.0,
@@ -105,7 +107,7 @@ RECIPES = {
 RECIPES["authority"] = {**RECIPES["robust"], "dagger_randomize": ["authority"], "history_steps": 50,
                         "history_encoding": "thrust_authority", "near_chief_rounds": 3,
                         "second_randomize": ["authority", "noise_scale=0:10"], "second_dagger_rounds": 2,
-                        "second_near_chief_rounds": 1}
+                        "second_near_chief_rounds": 1, "authority_noise_estimate": True}
 # The near-chief rounds' settings, dropped from a run's settings without them (runs from before).
 NEAR_CHIEF_SETTINGS = ("near_chief_rounds", "near_chief_rollouts", "near_chief", "near_chief_label_every")
 UNSET = object()  # a recipe's flag not given on the command line
@@ -271,8 +273,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--output-dir", type=Path, default=Path("outputs/demo"))
     p.add_argument("--seed", type=int, default=1000, help="training seed (lerobot-train --seed)")
     p.add_argument("--recipe", choices=RECIPES, default="robust",
-                   help="the expert, plants, κ, the keep-out features, the near-chief rounds, the history and the "
-                        "second DAgger pass (the fourteen flags below, each overriding it when given)")
+                   help="the expert, plants, κ, the keep-out features, the near-chief rounds, the history, its "
+                        "noise estimate and the second DAgger pass (the fifteen flags below, each overriding it "
+                        "when given)")
     p.add_argument("--expert", choices=EXPERTS, default=UNSET, help="the labeller, recording and DAgger (ilsrd-record)")
     p.add_argument("--randomize", nargs="+", default=UNSET, metavar="PRESET|KEY=LO:HI",
                    help="record and roll out DAgger on per-episode plants drawn from these ranges (ilsrd-record)")
@@ -301,6 +304,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="ilsrd conditions on its last K steps (lerobot-train --policy.history_steps; 0: none)")
     p.add_argument("--history-encoding", choices=HISTORY_ENCODINGS, default=UNSET,
                    help="what of that window ilsrd sees (lerobot-train --policy.history_encoding)")
+    p.add_argument("--authority-noise-estimate", action=argparse.BooleanOptionalAction, default=UNSET,
+                   help="the authority estimate weighs its prior by the sensor noise the window shows "
+                        "(lerobot-train --policy.authority_noise_estimate; needs an authority --history-encoding)")
     p.add_argument("--second-dagger-rounds", type=int, default=UNSET, metavar="N",
                    help="a second DAgger pass after the near-chief rounds: N rounds as the first ones' (0: none) ...")
     p.add_argument("--second-near-chief-rounds", type=int, default=UNSET, metavar="N",
@@ -350,6 +356,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                  "second_dagger_rounds", "second_near_chief_rounds"):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.authority_noise_estimate and args.history_encoding == "steps":
+        p.error("--authority-noise-estimate weighs the authority estimate's prior: it needs --history-encoding "
+                "authority or thrust_authority, got steps")
     if args.history_encoding != "steps" and not args.history_steps:
         p.error(f"--history-encoding {args.history_encoding} estimates from the window: it needs --history-steps >= 1, "
                 f"got {args.history_steps}")
@@ -425,7 +434,8 @@ def main(argv=None) -> None:
     policy = {**({} if args.aggregation_coeff is None else {"aggregation_coeff": args.aggregation_coeff}),
               **({"keep_out_features": True} if args.keep_out_features else {}),
               **({"history_steps": args.history_steps, "history_encoding": args.history_encoding}
-                 if args.history_steps else {})}
+                 if args.history_steps else {}),
+              **({"authority_noise_estimate": True} if args.authority_noise_estimate else {})}
     stages.run("train_ilsrd", train_command("ilsrd_cpu", args.ilsrd_steps, dataset, out / "train_ilsrd", args, policy),
                reset=out / "train_ilsrd")
     stages.run("train_vanilla_bc", train_command("vanilla_bc_cpu", args.bc_steps, dataset, out / "train_vanilla_bc",
