@@ -373,6 +373,8 @@ def test_a_bad_history_encoding_is_refused_naming_the_field():
         config(history_steps=2, history_encoding="authority", authority_prior_std=0)
     with pytest.raises(ConfigFieldError, match="authority_noise_estimate"):
         config(history_steps=2, history_encoding="authority", authority_noise_estimate="yes")
+    with pytest.raises(ConfigFieldError, match="authority_noise_estimate weighs .* got 'steps'"):
+        config(history_steps=2, authority_noise_estimate=True)
 
 
 def test_the_authority_check_finds_each_recorded_plant(tmp_path, capsys):

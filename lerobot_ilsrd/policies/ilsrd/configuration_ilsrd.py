@@ -205,6 +205,9 @@ class ILSRDConfig(PreTrainedConfig):
             raise ValueError(f"history_encoding {self.history_encoding!r} estimates from the past actions: it needs history_steps >= 1 "
                              f"and history_actions true, got history_steps={self.history_steps}, "
                              f"history_actions={self.history_actions}")
+        if self.authority_noise_estimate and self.history_encoding == "steps":
+            raise ValueError("authority_noise_estimate weighs the authority estimate's prior: it needs history_encoding "
+                             "'authority' or 'thrust_authority', got 'steps'")
         if self.dim_model % self.n_heads:
             raise ValueError(f"dim_model ({self.dim_model}) must be divisible by n_heads ({self.n_heads})")
         if self.n_obs_steps != 1:
