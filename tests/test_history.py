@@ -271,6 +271,16 @@ def window_on(params, steps: int, seed: int = 0):
     return np.array(states), actions
 
 
+def window_input(policy, observed: np.ndarray, actions: np.ndarray):
+    """(past, now, history input) of a window of observed states (k + 1, 13) and the commands (k, 6), normalised
+    as the policy sees them: past (1, k, 13), now (1, 13), history (1, k, 20)."""
+    norm_state = lambda x: (torch.tensor(x, dtype=torch.float32) - policy.state_mean) / (policy.state_std + 1e-8)  # noqa: E731
+    past, now = norm_state(observed[:-1]).unsqueeze(0), norm_state(observed[-1:])
+    history = policy.history_input(past, policy._norm_action(torch.tensor(actions, dtype=torch.float32)).unsqueeze(0),
+                                   torch.zeros(1, len(actions), dtype=torch.bool), now)
+    return past, now, history
+
+
 @pytest.mark.parametrize("mismatch, expected", [
     ({}, [1.0] * 6),
     ({"mass_factor": 1.25, "thrust_gain": (0.5, 0.8, 1.2), "inertia_factor": (2.0, 1.0, 0.5)},
@@ -287,10 +297,7 @@ def test_the_authority_estimate_recovers_the_true_plants_gain_per_axis(mismatch,
                          dataset_stats=STATS)
     nominal = policy.nominal_plant
     states, actions = window_on(dyn.Mismatch(**mismatch).params(nominal), K * 40)
-    norm_state = lambda x: (torch.tensor(x, dtype=torch.float32) - policy.state_mean) / (policy.state_std + 1e-8)  # noqa: E731
-    past, now = norm_state(states[:-1]).unsqueeze(0), norm_state(states[-1:])
-    history = policy.history_input(past, policy._norm_action(torch.tensor(actions, dtype=torch.float32)).unsqueeze(0),
-                                   torch.zeros(1, K * 40, dtype=torch.bool), now)
+    past, now, history = window_input(policy, states, actions)
     gain = 1 + policy.authority_estimate(history, now)[0]
     assert (np.abs(gain.numpy() - expected) <= np.r_[[1e-3] * 3, [1e-2] * 3]).all(), gain
     default = ILSRDPolicy(config(history_steps=K * 40, history_encoding="authority"), dataset_stats=STATS)
@@ -303,11 +310,7 @@ def test_the_authority_estimate_recovers_the_true_plants_gain_per_axis(mismatch,
 
 def authority_estimate_of(policy, observed: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """1 + the policy's authority estimate (6,) over a window of observed states (k + 1, 13) and the commands (k, 6)."""
-    norm_state = lambda x: (torch.tensor(x, dtype=torch.float32) - policy.state_mean) / (policy.state_std + 1e-8)  # noqa: E731
-    past, now = norm_state(observed[:-1]).unsqueeze(0), norm_state(observed[-1:])
-    k = len(actions)
-    history = policy.history_input(past, policy._norm_action(torch.tensor(actions, dtype=torch.float32)).unsqueeze(0),
-                                   torch.zeros(1, k, dtype=torch.bool), now)
+    _, now, history = window_input(policy, observed, actions)
     return 1 + policy.authority_estimate(history, now)[0].numpy()
 
 
