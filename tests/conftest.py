@@ -4,6 +4,7 @@ and one tiny ablation run through ilsrd-ablation (its output read by the benchma
 import atexit
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -45,11 +46,40 @@ def fit(policy, batch, steps=40, lr=3e-3):
     return losses, info
 
 
-def run(cmd, cwd):
-    """Run a CLI with the test environment; fail with its output's tail if it fails."""
-    out = subprocess.run([str(c) for c in cmd], cwd=cwd, env=ENV, capture_output=True, text=True, timeout=600)
+class CLITimeout(AssertionError):
+    """A CLI ran past its time limit; the message ends with the Python stacks its processes dumped."""
+
+
+def run(cmd, cwd, timeout=600):
+    """Run a CLI with the test environment; fail with its output's tail if it fails.
+
+    The CLI runs in a process group of its own, so that on a time-out every process it started
+    (torchrun's workers, Ray's) first dumps its Python stacks (faulthandler, on SIGABRT) and is then
+    killed, instead of being left running; the dump is in the raised `CLITimeout`."""
+    proc = subprocess.Popen([str(c) for c in cmd], cwd=cwd, env={**ENV, "PYTHONFAULTHANDLER": "1"}, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        _signal_group(proc.pid, signal.SIGABRT)
+        try:
+            stdout, stderr = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            _signal_group(proc.pid, signal.SIGKILL)
+            stdout, stderr = proc.communicate()
+        raise CLITimeout(f"{cmd[0]} ran past {timeout} s:\n{stdout[-3000:]}{stderr[-6000:]}") from None
+    finally:
+        _signal_group(proc.pid, signal.SIGKILL)
+    out = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     return out
+
+
+def _signal_group(pgid, sig):
+    try:
+        os.killpg(pgid, sig)
+    except ProcessLookupError:
+        pass
 
 
 @pytest.fixture(scope="session")
