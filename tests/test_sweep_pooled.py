@@ -63,10 +63,33 @@ def test_bad_rows_are_refused_naming_them(runs, tmp_path):
         (["--row", f"PD={tmp_path}"], "holds no sweep.json"),
         (["--row", f"PD={a}:pd,{other}"], "episodes 1 differs from"),
         (["--row", f"PD={a}:pd", "--compare", "PD=MPC"], "--compare must be B=A"),
-        (["--row", f"PD={a}:pd", "--row", f"PID={a}:pid,{a}:pid", "--compare", "PD=PID"], "PD has 1 folders, PID 2"),
+        (["--row", f"PD={a}:pd", "--row", f"PID={a}:pid,{a}:pid", "--compare", "PD=PID"], "PD has 1 runs, PID 2"),
         (["--row", f"X={a}:mpc"], "0 of the 2 episodes of mpc at mass = 1"),
         (["--row", f"X={a}"], "several controllers"),
     ]
     for args, message in cases:
         proc = _cli(*args, "--output-dir", str(tmp_path / "out"))
         assert proc.returncode == 2 and message in proc.stderr, (args, proc.stderr)
+
+
+def test_a_run_flown_in_two_folders_pools_as_one(runs, tmp_path):
+    """One run's sweeps at different levels (FOLDER+FOLDER) read as the folder that flew them all."""
+    first, rest = tmp_path / "first", tmp_path / "rest"
+    sweep.main(["--controllers", "pd", "--sweeps", "mass", "--levels", "mass=1", *LEVELS[4:],
+                "--output-dir", str(first)])
+    sweep.main(["--controllers", "pd", *LEVELS[:2], "--levels", "mass=2", *LEVELS[4:], "--output-dir", str(rest)])
+    sweep_pooled.main(["--row", f"whole={runs / 'b'}", "--row", f"split={first}+{rest}", "--compare", "split=whole",
+                       "--output-dir", str(tmp_path / "out")])
+    result = json.loads((tmp_path / "out" / "pooled.json").read_text())
+    assert result["rows"]["split"] == [f"{first}+{rest}"]
+    for name in ("mass", "noise"):
+        whole, split = result["summaries"][name]["whole"], result["summaries"][name]["split"]
+        assert set(split) == set(whole)  # the levels, the nominal one included
+        for level in whole:
+            assert {k: split[level][k] for k in whole[level]} == whole[level]
+            assert {k: split[level]["paired"][k] for k in ("pairs", "better", "worse")} == {"pairs": 2, "better": 0,
+                                                                                           "worse": 0}
+    both = _cli("--row", f"X={first}+{runs / 'b'}", "--output-dir", str(tmp_path / "again"))
+    assert both.returncode == 2 and f"is in both {first} and {runs / 'b'}" in both.stderr, both.stderr
+    short = _cli("--row", f"X={runs / 'b'}", "--row", f"Y={rest}", "--output-dir", str(tmp_path / "again"))
+    assert short.returncode == 2 and "sweeps" in short.stderr and "differs from" in short.stderr, short.stderr

@@ -7,11 +7,13 @@ python -m lerobot_ilsrd.benchmark.sweep_pooled --output-dir OUT \
     --row "IL-SRD robust=SWEEPS/robust_1000,SWEEPS/robust_2000" --compare "IL-SRD robust=IL-SRD"
 ```
 
-A row is ``NAME=FOLDER[:CONTROLLER],...``: the named controller's episodes in each folder (one
-folder a training run; the controller may be left out where a folder holds one). Every folder must
-hold the same sweeps, levels, seeds and episode length (its ``sweep.json``) and every episode of
-each point, or the tool says which is missing; the nominal level joins each sweep where every
-folder holds it (one env shared by all sweeps). ``--compare B=A`` pairs B's folders with A's in
+A row is ``NAME=RUN[:CONTROLLER],...``: the named controller's episodes in each run (one a
+training run; the controller may be left out where a run holds one). A run is a folder, or
+``FOLDER+FOLDER...``: one training run's sweeps flown at different levels (e.g. a widened sweep,
+then levels past it), read as one. Every run must hold the same sweeps and levels, and every
+folder the same seeds and episode length (its ``sweep.json``), every episode of each point once,
+or the tool says which is missing; the nominal level joins each sweep where every
+run holds it (one env shared by all sweeps). ``--compare B=A`` pairs B's runs with A's in
 order, episode by episode (`paired.episode_id`), and adds McNemar's exact test of docking at each
 point. Writes ``pooled.md`` (a table per sweep: docked pooled with its 95 % interval, per run, the
 collisions with the chief, ATTP and ATRP), ``pooled.json`` and ``fig_<sweep>.png`` (`sweep.plot`).
@@ -32,19 +34,26 @@ from .paired import rows_by_episode
 from .sweep import SWEEPS, Sweep, plot, point_summary
 
 SETTINGS_FILE = "sweep.json"
-SHARED_SETTINGS = ("sweeps", "episodes", "seed", "episode_steps")
+SHARED_SETTINGS = ("episodes", "seed", "episode_steps")
 
 
-def parse_row(spec: str) -> tuple[str, list[tuple[Path, str | None]]]:
-    """``NAME=FOLDER[:CONTROLLER],...`` → (name, [(folder, controller or None)]); ValueError naming
-    the bad spec."""
-    name, sep, folders = spec.partition("=")
-    if not sep or not name.strip() or not folders.strip():
-        raise ValueError(f"--row must be NAME=FOLDER[:CONTROLLER],..., got {spec!r}")
+class Run(tuple):
+    """One training run's sweep folders (a tuple of Paths), named as given: ``A`` or ``A+B``."""
+
+    def __str__(self) -> str:
+        return "+".join(map(str, self))
+
+
+def parse_row(spec: str) -> tuple[str, list[tuple[Run, str | None]]]:
+    """``NAME=RUN[:CONTROLLER],...`` (a run: ``FOLDER[+FOLDER...]``) → (name, [(run, controller or
+    None)]); ValueError naming the bad spec."""
+    name, sep, runs = spec.partition("=")
+    if not sep or not name.strip() or not runs.strip():
+        raise ValueError(f"--row must be NAME=FOLDER[+FOLDER...][:CONTROLLER],..., got {spec!r}")
     out = []
-    for item in folders.split(","):
-        folder, _, controller = item.partition(":")
-        out.append((Path(folder), controller or None))
+    for item in runs.split(","):
+        folders, _, controller = item.partition(":")
+        out.append((Run(Path(f) for f in folders.split("+")), controller or None))
     return name.strip(), out
 
 
@@ -57,7 +66,28 @@ def read_settings(folder: Path) -> dict:
         settings = json.loads(path.read_text())["settings"]
     except (json.JSONDecodeError, KeyError) as e:
         raise ValueError(f"{path}: not an ilsrd-sweep settings file ({e})") from None
-    return {k: settings[k] for k in SHARED_SETTINGS}
+    return {k: settings[k] for k in (*SHARED_SETTINGS, "sweeps")}
+
+
+def read_run(run: Run, controller: str | None) -> tuple[dict, dict[str, dict]]:
+    """(settings with each sweep's levels over the run's folders, the run's rows by episode id);
+    ValueError if two of its folders hold the same episode."""
+    settings, sweeps, episodes, seen = None, {}, {}, {}
+    for folder in run:
+        s = read_settings(folder)
+        if settings is None:
+            settings, first = s, folder
+        for key in SHARED_SETTINGS:
+            if s[key] != settings[key]:
+                raise ValueError(f"{folder}: {key} {s[key]} differs from {first}'s {settings[key]}")
+        for name, levels in s["sweeps"].items():
+            sweeps[name] = sorted({*sweeps.get(name, ()), *levels})
+        for key, row in rows_by_episode(folder, controller).items():
+            if key in seen:
+                raise ValueError(f"{run}: seed {row['seed']} at {json.dumps(row['env_kwargs'])} is in both "
+                                 f"{seen[key]} and {folder}")
+            seen[key], episodes[key] = folder, row
+    return {**settings, "sweeps": sweeps}, episodes
 
 
 def point_rows(episodes: dict[str, dict], sweep: Sweep, level: float, seeds: range, steps: int) -> dict[str, dict]:
@@ -67,36 +97,35 @@ def point_rows(episodes: dict[str, dict], sweep: Sweep, level: float, seeds: ran
             if r["env_kwargs"] == env_kwargs and r["seed"] in seeds and r["episode_steps"] == steps}
 
 
-def pool(rows: dict[str, list[tuple[Path, str | None]]], compare: dict[str, str]) -> tuple[dict, dict]:
+def pool(rows: dict[str, list[tuple[Run, str | None]]], compare: dict[str, str]) -> tuple[dict, dict]:
     """(shared settings, {sweep: {row: {level: summary}}}): each row's points pooled over its
-    folders, with each folder's docked count and, for a compared row, McNemar against its pair."""
+    runs, with each run's docked count and, for a compared row, McNemar against its pair."""
     settings, episodes = None, {}
-    for name, folders in rows.items():
-        for folder, controller in folders:
-            s = read_settings(folder)
+    for name, row_runs in rows.items():
+        for run, controller in row_runs:
+            s, episodes[name, run, controller] = read_run(run, controller)
             if settings is None:
-                settings, first = s, folder
-            for key in SHARED_SETTINGS:
+                settings, first = s, run
+            for key in ("sweeps", *SHARED_SETTINGS):
                 if s[key] != settings[key]:
-                    raise ValueError(f"{folder}: {key} {s[key]} differs from {first}'s {settings[key]}")
-            episodes[name, folder, controller] = rows_by_episode(folder, controller)
+                    raise ValueError(f"{run}: {key} {s[key]} differs from {first}'s {settings[key]}")
     seeds = range(settings["seed"], settings["seed"] + settings["episodes"])
     steps = settings["episode_steps"]
     levels = {}
     for sweep_name, flown in settings["sweeps"].items():
         sweep = SWEEPS[sweep_name]
-        # The nominal env is one point shared by every sweep: drawn in each where every folder holds it.
+        # The nominal env is one point shared by every sweep: drawn in each where every run holds it.
         shared = all(len(point_rows(e, sweep, sweep.nominal, seeds, steps)) == len(seeds) for e in episodes.values())
         levels[sweep_name] = sorted({*flown, sweep.nominal}) if shared else list(flown)
     runs, out = {}, {}
     for sweep_name, sweep_levels in levels.items():
-        for name, folders in rows.items():
+        for name, row_runs in rows.items():
             for level in sweep_levels:
                 per_run = []
-                for folder, controller in folders:
-                    point = point_rows(episodes[name, folder, controller], SWEEPS[sweep_name], level, seeds, steps)
+                for run, controller in row_runs:
+                    point = point_rows(episodes[name, run, controller], SWEEPS[sweep_name], level, seeds, steps)
                     if len(point) != len(seeds):
-                        raise ValueError(f"{folder}: {len(point)} of the {len(seeds)} episodes of "
+                        raise ValueError(f"{run}: {len(point)} of the {len(seeds)} episodes of "
                                          f"{controller or 'its controller'} at {sweep_name} = {level:g}")
                     per_run.append(point)
                 runs[sweep_name, name, level] = per_run
@@ -134,10 +163,11 @@ def table(sweep: Sweep, summaries: dict[str, dict[float, dict]]) -> str:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m lerobot_ilsrd.benchmark.sweep_pooled",
                                 description=__doc__.split("\n\n")[0])
-    p.add_argument("--row", action="append", required=True, metavar="NAME=FOLDER[:CONTROLLER],...",
-                   help="a table row: that controller's episodes in these sweep folders (one a training run)")
+    p.add_argument("--row", action="append", required=True, metavar="NAME=FOLDER[+FOLDER...][:CONTROLLER],...",
+                   help="a table row: that controller's episodes in these sweep folders (one a training run; "
+                        "A+B: one run's sweeps at different levels, read as one)")
     p.add_argument("--compare", action="append", default=[], metavar="B=A",
-                   help="pair row B's folders with row A's in order and test docking (McNemar)")
+                   help="pair row B's runs with row A's in order and test docking (McNemar)")
     p.add_argument("--output-dir", type=Path, required=True)
     args = p.parse_args(argv)
     try:
@@ -148,17 +178,17 @@ def main(argv=None) -> None:
             if not sep or b not in rows or a not in rows:
                 raise ValueError(f"--compare must be B=A with two --row names ({', '.join(rows)}), got {spec!r}")
             if len(rows[a]) != len(rows[b]):
-                raise ValueError(f"--compare {spec}: {b} has {len(rows[b])} folders, {a} {len(rows[a])}")
+                raise ValueError(f"--compare {spec}: {b} has {len(rows[b])} runs, {a} {len(rows[a])}")
             compare[b] = a
         settings, pooled = pool(rows, compare)
     except (ValueError, CorruptFileError) as e:
         p.exit(2, f"{p.prog}: error: {e}\n")
     out = create_output_dir(args.output_dir, p.prog)
-    runs = {name: [f"{f}{':' + c if c else ''}" for f, c in folders] for name, folders in rows.items()}
+    runs = {name: [f"{run}{':' + c if c else ''}" for run, c in row_runs] for name, row_runs in rows.items()}
     sections = [f"# Sweeps pooled over training runs\n\n{settings['episodes']} episodes per level and run, seeds "
                 f"{settings['seed']}-{settings['seed'] + settings['episodes'] - 1}, {settings['episode_steps']} steps; "
                 f"docked judged at the final state. Rows: `{json.dumps(runs)}`.\n"]
-    runs_per_row = {len(folders) for folders in rows.values()}
+    runs_per_row = {len(row_runs) for row_runs in rows.values()}
     for sweep_name, summaries in pooled.items():
         sweep = replace(SWEEPS[sweep_name], levels=tuple(settings["sweeps"][sweep_name]))
         plot(sweep, summaries, out / f"fig_{sweep_name}.png",
