@@ -26,12 +26,13 @@ def test_accelerate_launch_trains_ilsrd_on_two_processes(tiny_dataset, tmp_path)
     # Alone this takes ~20 s; one CI run (2026-12-24) hung past 600 s after the processes had
     # started, which 21 runs here (20 beside CPU hogs) never did. A hang is retried once on a new port, with
     # the first try's stacks kept as a warning; a second hang, or any error, fails the test.
+    out = tmp_path / "train"
     try:
-        result = launch(tiny_dataset, tmp_path / "train", tmp_path)
+        result = launch(tiny_dataset, out, tmp_path)
     except CLITimeout as hang:
         warnings.warn(f"accelerate launch hung; retried once. {hang}")
-        result = launch(tiny_dataset, tmp_path / "retry", tmp_path)
+        out = tmp_path / "retry"
+        result = launch(tiny_dataset, out, tmp_path)
     log = result.stdout + result.stderr
-    out = tmp_path / ("retry" if (tmp_path / "retry").exists() else "train")
     assert "Effective batch size: 4 x 2 = 8" in log and "[rank1]" in log
     assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
