@@ -205,6 +205,20 @@ def test_lerobot_train_with_an_authority_estimate_acts_in_closed_loop_and_dagger
     assert dagger.lead_in_steps(checkpoint) == 0  # the expert's labels are not the actions flown
 
 
+def test_lerobot_eval_flies_a_history_checkpoint_with_thrust_compensation_and_refuses_it_without_history(
+        history_checkpoint, checkpoint, tmp_path):
+    """The flag is the checkpoint's config read by the real CLI: `--policy.thrust_compensation=true`
+    flies a misaligned plant; on a checkpoint without a history it is refused naming the field."""
+    flags = ["--env.type=spacecraft_docking", "--env.randomize={thrust_misalignment_deg: [75, 75]}", "--env.episode_length=15",
+             "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", "--policy.thrust_compensation=true"]
+    run([BIN / "lerobot-eval", f"--policy.path={history_checkpoint}", *flags, f"--output_dir={tmp_path / 'eval'}"],
+        tmp_path)
+    assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+    res = cli("lerobot-eval", f"--policy.path={checkpoint}", *flags, f"--output_dir={tmp_path / 'refused'}",
+              cwd=tmp_path)
+    assert res.returncode != 0 and "thrust_compensation" in res.stderr + res.stdout and "history_steps=0" in res.stderr + res.stdout
+
+
 def test_a_dagger_segment_begins_with_the_history_its_rollout_flew(history_checkpoint, tmp_path):
     """DAgger for a history policy: each segment's first k frames are the k observations its
     policy acted on before the visited state (the rollout rerun alone is the oracle), with the
@@ -361,6 +375,104 @@ def test_with_the_noise_estimate_commands_that_answer_sensor_noise_do_not_bias_t
     weak_states, weak_actions = window_on(dyn.Mismatch(thrust_gain=0.5).params(fixed.nominal_plant), k)
     assert np.allclose(authority_estimate_of(fixed, weak_states, weak_actions),
                        authority_estimate_of(adaptive, weak_states, weak_actions))
+
+
+def rotation_matrix(angle_deg: float, axis) -> np.ndarray:
+    """Rodrigues' formula: the rotation by angle_deg about axis (the oracle, not the quaternion code)."""
+    k = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    a = np.radians(angle_deg)
+    return np.eye(3) + np.sin(a) * cross + (1 - np.cos(a)) * cross @ cross
+
+
+TURNED = {"mass_factor": 1.25, "thrust_gain": 0.8, "thrust_misalignment_deg": 75.0, "thrust_misalignment_axis": (1.0, -2.0, 0.5)}
+
+
+def test_the_thrust_response_estimate_recovers_a_turned_and_weakened_thruster_set():
+    """The closed form: with noiseless readings of a plant whose thrusters are turned by 75° about
+    a body axis, with gain g and mass factor m, the body-frame fit over the window is (g/m)·M, M
+    the rotation (Rodrigues' formula), up to the attitude's turn within a step (~2e-3 rad here); the
+    sums of two halves of the window give the same fit as the whole (the closed loop adds one
+    step's sums at a time); pads carry no evidence (the prior, I)."""
+    from lerobot_ilsrd.envs import dynamics as dyn
+
+    k = 120
+    policy = ILSRDPolicy(config(history_steps=k, history_encoding="authority", authority_prior_std=10.0,
+                                thrust_compensation=True), dataset_stats=STATS)
+    states, actions = window_on(dyn.Mismatch(**TURNED).params(policy.nominal_plant), k)
+    past, now, history = window_input(policy, states, actions)
+    expected = 0.8 / 1.25 * rotation_matrix(75.0, TURNED["thrust_misalignment_axis"])
+    found = policy.thrust_response_estimate(history, now)[0].numpy()
+    assert np.abs(found - expected).max() <= 5e-3, found
+    halves = [policy.thrust_response_sums(window_input(policy, states[a:b + 1], actions[a:b])[2],
+                                          window_input(policy, states[a:b + 1], actions[a:b])[1]) for a, b in ((0, 60), (60, k))]
+    summed = policy.thrust_response({key: halves[0][key] + halves[1][key] for key in halves[0]})[0].numpy()
+    assert np.allclose(summed, found, atol=1e-6)
+    pads = policy.history_input(past, torch.zeros(1, k, 6), torch.ones(1, k, dtype=torch.bool), now)
+    assert torch.allclose(policy.thrust_response_estimate(pads, now)[0], torch.eye(3))
+
+
+def test_compensated_thrust_is_realised_as_commanded_or_kept_in_direction_within_the_limits():
+    """`compensate_thrust` at the true response: the true plant (dynamics.realised_thrust) turns
+    the sent thrust into the commanded one; where that needs more than the thrust limit (a weak
+    plant), the sent thrust keeps the direction of the exact inverse at the limit; the torque passes."""
+    from lerobot_ilsrd.envs import dynamics as dyn
+
+    policy = ILSRDPolicy(config(history_steps=2, thrust_compensation=True), dataset_stats=STATS)
+    rng = np.random.default_rng(4)
+    q = rng.standard_normal(4)
+    q /= np.linalg.norm(q)
+    state = np.r_[rng.standard_normal(6), q, rng.standard_normal(3) * 0.01]
+    norm_state = ((torch.tensor(state, dtype=torch.float32) - policy.state_mean) / (policy.state_std + 1e-8))[None]
+    for gain, command in ((1.0, [0.05, -0.08, 0.03]), (0.3, [0.15, -0.18, 0.1])):
+        mismatch = {**TURNED, "mass_factor": 1.0, "thrust_gain": gain}
+        params = dyn.Mismatch(**mismatch).params(policy.nominal_plant)
+        response = torch.tensor(gain * rotation_matrix(75.0, TURNED["thrust_misalignment_axis"]), dtype=torch.float32)[None]
+        action = torch.tensor([*command, 1.0, -2.0, 0.5], dtype=torch.float32)
+        sent = policy._unnorm_action(policy.compensate_thrust(policy._norm_action(action)[None], norm_state, response))[0]
+        realised = np.array(dyn.realised_thrust(q, sent[:3].double().numpy(), params))
+        assert torch.allclose(sent[3:], action[3:], atol=1e-5)
+        if gain == 1.0:
+            assert np.allclose(realised, command, atol=1e-5)
+        else:  # the inverse asks for more than 0.2 N/kg: the same direction, at the limit
+            assert np.abs(sent[:3].numpy()).max() == pytest.approx(0.2, rel=1e-5)
+            assert np.allclose(realised / np.linalg.norm(realised), np.array(command) / np.linalg.norm(command), atol=1e-5)
+            assert np.linalg.norm(realised) < np.linalg.norm(command)
+
+
+def test_in_closed_loop_thrust_compensation_learns_the_plant_and_the_network_keeps_its_own_commands():
+    """On a turned thruster set without sensor noise, the closed loop's fit over every step since
+    reset approaches (g/m)·M, the policy returns the compensated action and keeps the one it
+    commanded in the history the network sees; reset() forgets the plant. (The untrained network's
+    torques would spin the deputy past any attitude model: the loop flies its thrust alone.)"""
+    torch.manual_seed(0)
+    policy = ILSRDPolicy(config(history_steps=4, history_encoding="thrust_authority", thrust_compensation=True,
+                                authority_prior_std=10.0), dataset_stats=STATS).eval()  # a weak prior: the fit alone
+    seen = record_history(policy)
+    env = gym.make("SpacecraftDocking-v0", **TURNED)
+    start = np.r_[60.0, -40.0, 20.0, 0.1, 0.0, -0.1, 1.0, 0.0, 0.0, 0.0, 0.3, -0.2, 0.1]
+    obs, _ = env.reset(seed=5, options={"initial_state": start})
+    norm = lambda o: ((torch.tensor(o, dtype=torch.float32) - policy.state_mean) / (policy.state_std + 1e-8))[None]  # noqa: E731
+    policy.reset()
+    for _ in range(150):
+        action = policy._unnorm_action(policy.select_action({"observation.state": norm(obs["agent_pos"])}))[0]
+        obs, *_ = env.step(np.r_[action[:3].numpy(), [0.0] * 3])
+    expected = 0.8 / 1.25 * rotation_matrix(75.0, TURNED["thrust_misalignment_axis"])
+    assert np.abs(policy.thrust_response(policy._response_sums)[0].numpy() - expected).max() <= 0.02
+    _, commanded, sent = policy._history[-1]
+    assert not torch.allclose(commanded, sent) and torch.allclose(policy._norm_action(action)[None], sent, atol=1e-5)
+    assert len(seen) == 150  # the network's history held the commanded actions: a pad-free window of them
+    history = policy._closed_loop_history(norm(obs["agent_pos"]))
+    assert torch.equal(history[0, -1, 13:19], commanded[0])
+    policy.reset()
+    assert not policy._response_sums and not policy._history
+
+
+def test_thrust_compensation_without_a_history_is_refused_naming_the_field():
+    with pytest.raises(ConfigFieldError, match="thrust_compensation.*history_steps=0"):
+        config(thrust_compensation=True)
+    with pytest.raises(ConfigFieldError, match="thrust_compensation"):
+        config(thrust_compensation="yes")
 
 
 def test_a_bad_history_encoding_is_refused_naming_the_field():

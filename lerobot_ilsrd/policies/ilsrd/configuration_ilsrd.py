@@ -95,6 +95,13 @@ class ILSRDConfig(PreTrainedConfig):
         over the nominal, ≥ 1, from the position readings' one-step residuals against the nominal
         model, which the authority barely moves), as at k× noise the commands that answer it
         bias ĝ upwards: at 10× to ~1.4 at the hold, at 30× to the clip.
+        thrust_compensation (closed loop only, so a trained checkpoint can fly with it or
+        without): send the thrust the network commands through the inverse of the plant's 3×3
+        thrust response, `ILSRDPolicy.thrust_response_estimate`, fitted in the body frame over the
+        last history_steps steps' applied thrusts (with the prior and noise weighting above), so a
+        turned or weakened thruster set delivers the commanded direction; the network's own
+        history keeps the thrust it commanded, so it sees the compensated plant. Needs
+        history_steps >= 1 and history_actions.
     State embedding: multiscale_features adds saturating features of the error to the docking
         target at feature_scale_factors × the docking tolerances (see `StateEncoder`);
         keep_out_features adds three of the chief: the gap to its keep-out sphere
@@ -114,6 +121,7 @@ class ILSRDConfig(PreTrainedConfig):
     history_encoding: str = "steps"
     authority_prior_std: float = 0.1
     authority_noise_estimate: bool = False
+    thrust_compensation: bool = False
     chunk_size: int = 20
     chunk_stride: int = 5
     n_action_steps: int | None = None
@@ -199,11 +207,15 @@ class ILSRDConfig(PreTrainedConfig):
         checks.choice("history_encoding", self.history_encoding, HISTORY_ENCODINGS)
         checks.positive("authority_prior_std", self.authority_prior_std)
         for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "keep_out_features",
-                     "pre_norm", "use_vae", "history_actions", "authority_noise_estimate"):
+                     "pre_norm", "use_vae", "history_actions", "authority_noise_estimate", "thrust_compensation"):
             checks.boolean(name, getattr(self, name))
         if self.history_encoding != "steps" and not (self.history_steps and self.history_actions is True):
             raise ValueError(f"history_encoding {self.history_encoding!r} estimates from the past actions: it needs history_steps >= 1 "
                              f"and history_actions true, got history_steps={self.history_steps}, "
+                             f"history_actions={self.history_actions}")
+        if self.thrust_compensation and not (self.history_steps and self.history_actions is True):
+            raise ValueError(f"thrust_compensation estimates the thrust response from the past actions: it needs "
+                             f"history_steps >= 1 and history_actions true, got history_steps={self.history_steps}, "
                              f"history_actions={self.history_actions}")
         if self.authority_noise_estimate and self.history_encoding == "steps":
             raise ValueError("authority_noise_estimate weighs the authority estimate's prior: it needs history_encoding "

@@ -279,7 +279,8 @@ class ILSRDPolicy(PreTrainedPolicy):
         if self.ensembler is not None:
             self.ensembler.reset()
         self._queue = deque([], maxlen=self.config.n_action_steps)
-        self._history = deque([], maxlen=self.config.history_steps)  # (state, action) pairs, normalised
+        self._history = deque([], maxlen=self.config.history_steps)  # (state, commanded, sent action), normalised
+        self._response_sums = {}  # thrust_response_sums of every step since reset (thrust_compensation)
         self._step = 0
 
     # ------------------------------------------------------------------ units
@@ -347,6 +348,55 @@ class ILSRDPolicy(PreTrainedPolicy):
         that noise in r, which biases ĝ where the commands are that small; the prior's weight
         holds such windows near 1 — with authority_noise_estimate, times `noise_level` of the
         window, so it holds them at any noise."""
+        valid, _, response, residual, position_residual = self._window_responses(history, state)
+        prior = self.authority_prior
+        if self.config.authority_noise_estimate:
+            prior = prior * self.noise_level(position_residual, valid)
+        gain = ((valid * response * residual).sum(1) + prior) / ((valid * response ** 2).sum(1) + prior)
+        return (gain - 1).clamp(-1.0, 2.0).to(state.dtype)
+
+    def thrust_response_estimate(self, history: Tensor, state: Tensor) -> Tensor:
+        """The plant's thrust response (B, 3, 3, body frame) over the window of `history_input`
+        (B, k, 20) ending at the normalised state (B, 13): `thrust_response` of its
+        `thrust_response_sums`."""
+        return self.thrust_response(self.thrust_response_sums(history, state))
+
+    def thrust_response_sums(self, history: Tensor, state: Tensor) -> dict[str, Tensor]:
+        """The least-squares sums of a thrust response fit over the window of `history_input`
+        (B, k, 20) ending at the normalised state (B, 13), float64, which add over windows: "fit"
+        Σ r·bᵀ and "spread" Σ b·bᵀ (B, 3, 3), with b and r the velocity parts of
+        `authority_estimate`'s commanded response and observed residual turned into the body frame
+        at each step's mid-attitude (the mean of its two readings' quaternions: at the start's
+        tumble of up to 1 rad/s a step turns the body by 0.1 rad); "noise" and "pairs" (B, 1),
+        `noise_level`'s sum and count."""
+        valid, past, response, residual, position_residual = self._window_responses(history, state)
+        before = past[..., 6:10]
+        after = torch.cat([before[:, 1:], self._unnorm_state(state)[:, 6:10].double().unsqueeze(1)], dim=1)
+        after = after * torch.sign((before * after).sum(-1, keepdim=True) + 1e-12)  # q and −q are one attitude
+        attitude = dyn.quat_conj(tuple(F.normalize(before + after, dim=-1).unbind(-1)))
+        b, r = (valid * torch.stack(dyn.quat_rotate(attitude, tuple(x[..., :3].unbind(-1))), -1)
+                for x in (response, residual))
+        noise, pairs = self._noise_sums(position_residual, valid)
+        return {"fit": r.transpose(1, 2) @ b, "spread": b.transpose(1, 2) @ b, "noise": noise, "pairs": pairs}
+
+    def thrust_response(self, sums: dict[str, Tensor]) -> Tensor:
+        """Ĝ (B, 3, 3) minimising Σ‖r − Ĝ·b‖² + λ‖Ĝ − I‖² from `thrust_response_sums`, λ the
+        authority estimate's prior weight on the velocity (times the sums' noise level with
+        authority_noise_estimate). A thruster set turned by rotation M with gain g over mass
+        factor m has Ĝ = (g/m)·M (the realised thrust is R·M·Rᵀ of the commanded one), so Ĝ⁻¹
+        undoes a misalignment, which a per-axis gain cannot."""
+        prior = self.authority_prior[0].expand_as(sums["noise"])
+        if self.config.authority_noise_estimate:
+            prior = prior * self._noise_ratio(sums["noise"], sums["pairs"])
+        weight = prior.unsqueeze(-1) * torch.eye(3, dtype=prior.dtype, device=prior.device)  # (B, 3, 3)
+        fit, spread = sums["fit"] + weight, sums["spread"] + weight
+        return torch.linalg.solve(spread, fit.transpose(1, 2)).transpose(1, 2).to(self.state_mean.dtype)
+
+    def _window_responses(self, history: Tensor, state: Tensor):
+        """Per pair of consecutive steps in a `history_input` window ending at `state`, float64:
+        its validity (B, k, 1), the earlier physical state (B, k, 13), over `RESPONSE` the nominal
+        model's one-step response to the action and the observed next state less the unforced
+        step (B, k, 6), and the position reading less the nominal model's prediction (B, k, 3)."""
         valid = (history[..., -1] == 0).unsqueeze(-1).double()  # a pair is valid where its first step is
         past = self._unnorm_state(history[..., :dyn.STATE_DIM] + state.unsqueeze(1)).double()
         after = torch.cat([past[:, 1:], self._unnorm_state(state).double().unsqueeze(1)], dim=1)
@@ -358,11 +408,23 @@ class ILSRDPolicy(PreTrainedPolicy):
 
         free, commanded = step(torch.zeros_like(action)), step(action)
         response, residual = commanded[..., RESPONSE] - free[..., RESPONSE], after[..., RESPONSE] - free[..., RESPONSE]
-        prior = self.authority_prior
-        if self.config.authority_noise_estimate:
-            prior = prior * self.noise_level(after[..., :3] - commanded[..., :3], valid)
-        gain = ((valid * response * residual).sum(1) + prior) / ((valid * response ** 2).sum(1) + prior)
-        return (gain - 1).clamp(-1.0, 2.0).to(state.dtype)
+        return valid, past, response, residual, after[..., :3] - commanded[..., :3]
+
+    def compensate_thrust(self, action: Tensor, state: Tensor, response: Tensor) -> Tensor:
+        """The normalised action (B, 6) whose thrust the plant of body-frame thrust response
+        `response` (B, 3, 3) turns into the thrust of normalised `action` at normalised `state`:
+        R·Ĝ⁻¹·Rᵀ applied to it, Ĝ's singular values held in [0.1, 10] (a window that excites an
+        axis weakly must not invert to a huge thrust), then scaled as a whole into the thrust
+        limits so its direction is kept; the torque unchanged."""
+        physical = self._unnorm_action(action)
+        attitude = tuple(self._unnorm_state(state)[..., 6:10].unbind(-1))
+        u, s, vh = torch.linalg.svd(response)
+        inverse = vh.transpose(1, 2) @ torch.diag_embed(1 / s.clamp(0.1, 10.0)) @ u.transpose(1, 2)
+        body = dyn.quat_rotate(dyn.quat_conj(attitude), tuple(physical[:, :3].unbind(-1)))
+        body = (inverse @ torch.stack(body, -1).unsqueeze(-1)).squeeze(-1)
+        thrust = torch.stack(dyn.quat_rotate(attitude, tuple(body.unbind(-1))), -1)
+        excess = (thrust.abs() / self.action_limit[:3]).amax(-1, keepdim=True).clamp_min(1.0)
+        return self._norm_action(torch.cat([thrust / excess, physical[:, 3:]], -1))
 
     def noise_level(self, position_residual: Tensor, valid: Tensor) -> Tensor:
         """The window's sensor-noise variance over the nominal (B, 1), at least 1: the mean of
@@ -371,9 +433,16 @@ class ILSRDPolicy(PreTrainedPolicy):
         nominal variance, 2·SENSOR_NOISE_STD² (two readings). A command moves the position by
         ½·a·dt² in a step (≤ 1e-3 m at the thrust limit), so an authority error barely shows in it
         while the nominal noise's residual is 1.4e-2 m."""
-        ratio = (valid * position_residual ** 2 / self.position_residual_var).sum((1, 2))
-        pairs = (3 * valid.sum((1, 2))).clamp_min(1.0)
-        return (ratio / pairs).clamp_min(1.0).unsqueeze(-1)
+        return self._noise_ratio(*self._noise_sums(position_residual, valid))
+
+    def _noise_sums(self, position_residual: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+        """`noise_level`'s sum of squared residuals over their nominal variance and its count (B, 1)."""
+        ratio = (valid * position_residual ** 2 / self.position_residual_var).sum((1, 2)).unsqueeze(-1)
+        return ratio, 3 * valid.sum((1, 2)).unsqueeze(-1)
+
+    @staticmethod
+    def _noise_ratio(ratio: Tensor, pairs: Tensor) -> Tensor:
+        return (ratio / pairs.clamp_min(1.0)).clamp_min(1.0)
 
     def _network_history(self, history: Tensor | None, state: Tensor) -> Tensor | None:
         """What the network's history token embeds: the history input, or (components of) its authority estimate."""
@@ -381,14 +450,15 @@ class ILSRDPolicy(PreTrainedPolicy):
             return history
         return self.authority_estimate(history, state)[:, ESTIMATED[self.config.history_encoding]]
 
-    def _closed_loop_history(self, state: Tensor) -> Tensor:
-        """`history_input` at the current normalised state (B, 13) from the (state, action) pairs
-        of the last k select_action calls since reset(); missing steps are pads."""
+    def _closed_loop_history(self, state: Tensor, applied: bool = False) -> Tensor:
+        """`history_input` at the current normalised state (B, 13) from the last k select_action
+        calls since reset(): their states and the actions the network commanded (applied: the
+        actions sent, after thrust_compensation); missing steps are pads."""
         k, n, b = self.config.history_steps, len(self._history), state.shape[0]
         states, actions = state.new_zeros(b, k, dyn.STATE_DIM), state.new_zeros(b, k, dyn.ACTION_DIM)
         if n:
-            past_states, past_actions = zip(*self._history)
-            states[:, k - n:], actions[:, k - n:] = torch.stack(past_states, 1), torch.stack(past_actions, 1)
+            past_states, commanded, sent = zip(*self._history)
+            states[:, k - n:], actions[:, k - n:] = torch.stack(past_states, 1), torch.stack(sent if applied else commanded, 1)
         is_pad = (torch.arange(k, device=state.device) < k - n).expand(b, k)
         return self.history_input(states, actions, is_pad, state)
 
@@ -458,7 +528,10 @@ class ILSRDPolicy(PreTrainedPolicy):
         post-processor). With history_steps > 0 it conditions on the last k steps since reset()
         and keeps this step's normalised state and action, clipped to the actuator limits (as
         the dataset's action column, the expert's label, is clipped: `ilsrd-record`); the
-        commanded action, not the one applied after a safety filter or execution noise."""
+        commanded action, not the one applied after a safety filter or execution noise. With
+        thrust_compensation it returns the commanded action through `compensate_thrust` at the
+        `thrust_response` of every step since reset() (the actions it returned and the readings
+        after them; the misalignment and gain it undoes are fixed in an episode), and keeps both."""
         if self.training:  # eval() walks every module: a fifth of a batched step's cost
             self.eval()
         self._step += 1
@@ -478,7 +551,15 @@ class ILSRDPolicy(PreTrainedPolicy):
             x = self._norm_action(self.servo(state, self._unnorm_state(x)))
         if self.config.history_steps:
             low, high = self._norm_action(self.action_bounds)
-            self._history.append((batch[OBS_STATE], torch.clamp(x, low, high)))
+            state, commanded = batch[OBS_STATE], torch.clamp(x, low, high)
+            if self.config.thrust_compensation:
+                if self._history:  # the last step's pair joins the episode's sums
+                    last = self.thrust_response_sums(self._closed_loop_history(state, applied=True)[:, -1:], state)
+                    self._response_sums = {k: v + last[k] for k, v in self._response_sums.items()} \
+                        if self._response_sums else last
+                if self._response_sums:
+                    x = self.compensate_thrust(commanded, state, self.thrust_response(self._response_sums))
+            self._history.append((state, commanded, torch.clamp(x, low, high)))
         return x
 
     # ------------------------------------------------------------------ training
