@@ -227,6 +227,36 @@ def _run_ray(fn, tasks, workers, address, num_cpus, num_gpus, retries):
         if per_node:
             print(f"[ray] {fn.__name__}: {sum(per_node.values())} tasks on {len(per_node)} node(s): " + ", ".join(
                 f"{node[:8]} {n}" for node, n in sorted(per_node.items())), file=sys.stderr, flush=True)
+        _remove_copies(ray)
+
+
+def _remove_copies(ray) -> None:
+    """Remove every node's unpacked copies of what this process shipped: Ray kills its idle
+    workers, so their atexit hooks do not run and the copies would stay in each node's temp dir.
+    One zero-CPU task a live node, waited on for `CONNECT_TIMEOUT_S` at most; a node that does
+    not answer keeps its copies."""
+    if not _SHIPPED:
+        return
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    prefixes = [_copy_prefix(digest) for digest in _SHIPPED]
+    try:
+        remover = ray.remote(_remove_local_copies)
+        refs = [remover.options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(node["NodeID"], soft=False))
+                .remote(prefixes) for node in ray.nodes() if node["Alive"]]
+        ray.wait(refs, num_returns=len(refs), timeout=CONNECT_TIMEOUT_S)
+    except Exception:  # noqa: BLE001  (a Ray going down, e.g. after Ctrl-C: the copies are all that is lost)
+        pass
+
+
+def _copy_prefix(digest: str) -> str:
+    return f"ilsrd-{digest[:12]}."
+
+
+def _remove_local_copies(prefixes: Sequence[str]) -> None:
+    for entry in Path(tempfile.gettempdir()).iterdir():
+        if entry.name.startswith(tuple(prefixes)):
+            shutil.rmtree(entry, ignore_errors=True)
 
 
 def pack_dir(root: Path, entries: Sequence[str] | None = None) -> bytes:
@@ -273,15 +303,16 @@ def ship(path: Path, digest: str) -> Shipped:
 
 def local_copy(item: Path | Shipped | None) -> Path | None:
     """A path this process can read: `item` itself, or a `Shipped` one unpacked once per worker
-    process into its temp dir (removed when the worker exits)."""
+    process into its temp dir (removed when the worker exits, and on every node when the
+    `run_tasks` that shipped it ends; a worker Ray keeps for a later one unpacks it again)."""
     if not isinstance(item, Shipped):
         return item
-    if item.digest not in _COPIES:
+    if item.digest not in _COPIES or not _COPIES[item.digest].exists():
         import atexit
 
         import ray
 
-        scratch = Path(tempfile.mkdtemp(prefix=f"ilsrd-{item.digest[:12]}."))
+        scratch = Path(tempfile.mkdtemp(prefix=_copy_prefix(item.digest)))
         atexit.register(shutil.rmtree, scratch, True)
         unpack_dir(ray.get(item.ref), scratch / "shipped")
         _COPIES[item.digest] = scratch / "shipped" / item.name

@@ -10,6 +10,7 @@ import os
 from collections import Counter
 import socket
 import subprocess
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -161,11 +162,18 @@ def test_a_shipped_folder_or_file_is_unpacked_in_the_worker_not_read_at_its_path
     (folder / "sub").mkdir(parents=True)
     (folder / "sub" / "w.bin").write_bytes(b"weights")
     file.write_bytes(b"actor")
+    """Each worker reads its own unpacked copy, not the path; every node's copies are gone when
+    the run ends (the cluster's nodes share this machine's temp dir), though Ray kills its workers
+    before their atexit hooks run."""
     tasks = [(parallel.ship(folder, "digest-of-folder"),), (parallel.ship(file, "digest-of-file"),)]
-    copies = dict(parallel.run_tasks(parallel.local_copy, tasks, 2, "ray"))
-    assert copies[0] != folder and copies[0].name == "ckpt" and (copies[0] / "sub" / "w.bin").read_bytes() == b"weights"
-    assert copies[1] != file and copies[1].name == "actor.zip" and copies[1].read_bytes() == b"actor"
+    copies = {}
+    for i, copy in parallel.run_tasks(parallel.local_copy, tasks, 2, "ray"):  # read while the run lasts
+        copies[i] = copy
+        assert copy.read_bytes() == b"actor" if i else (copy / "sub" / "w.bin").read_bytes() == b"weights"
+    assert copies[0] != folder and copies[0].name == "ckpt" and copies[1] != file and copies[1].name == "actor.zip"
     assert parallel.ship(folder, "digest-of-folder") is tasks[0][0]  # put once per digest
+    assert not copies[0].exists() and not copies[1].exists()
+    assert not [p for p in Path(tempfile.gettempdir()).iterdir() if p.name.startswith(("ilsrd-digest-of-f"))]
 
 
 ABLATION = [*TINY_ABLATION, "--variants", "IL-SRD (ours)"]
