@@ -404,8 +404,10 @@ def test_the_thrust_response_estimate_recovers_a_turned_and_weakened_thruster_se
     expected = 0.8 / 1.25 * rotation_matrix(75.0, TURNED["thrust_misalignment_axis"])
     found = policy.thrust_response_estimate(history, now)[0].numpy()
     assert np.abs(found - expected).max() <= 5e-3, found
-    halves = [policy.thrust_response_sums(window_input(policy, states[a:b + 1], actions[a:b])[2],
-                                          window_input(policy, states[a:b + 1], actions[a:b])[1]) for a, b in ((0, 60), (60, k))]
+    halves = []
+    for a, b in ((0, 60), (60, k)):
+        _, end, window = window_input(policy, states[a:b + 1], actions[a:b])
+        halves.append(policy.thrust_response_sums(window, end))
     summed = policy.thrust_response({key: halves[0][key] + halves[1][key] for key in halves[0]})[0].numpy()
     assert np.allclose(summed, found, atol=1e-6)
     pads = policy.history_input(past, torch.zeros(1, k, 6), torch.ones(1, k, dtype=torch.bool), now)
