@@ -69,6 +69,13 @@ def read_settings(folder: Path) -> dict:
     return {k: settings[k] for k in (*SHARED_SETTINGS, "sweeps")}
 
 
+def check_shared(settings: dict, where, first: dict, first_where, keys) -> None:
+    """ValueError naming `where` if its `settings` differ from `first`'s (at `first_where`) in any of `keys`."""
+    for key in keys:
+        if settings[key] != first[key]:
+            raise ValueError(f"{where}: {key} {settings[key]} differs from {first_where}'s {first[key]}")
+
+
 def read_run(run: Run, controller: str | None) -> tuple[dict, dict[str, dict]]:
     """(settings with each sweep's levels over the run's folders, the run's rows by episode id);
     ValueError if two of its folders hold the same episode."""
@@ -77,9 +84,7 @@ def read_run(run: Run, controller: str | None) -> tuple[dict, dict[str, dict]]:
         s = read_settings(folder)
         if settings is None:
             settings, first = s, folder
-        for key in SHARED_SETTINGS:
-            if s[key] != settings[key]:
-                raise ValueError(f"{folder}: {key} {s[key]} differs from {first}'s {settings[key]}")
+        check_shared(s, folder, settings, first, SHARED_SETTINGS)
         for name, levels in s["sweeps"].items():
             sweeps[name] = sorted({*sweeps.get(name, ()), *levels})
         for key, row in rows_by_episode(folder, controller).items():
@@ -106,9 +111,7 @@ def pool(rows: dict[str, list[tuple[Run, str | None]]], compare: dict[str, str])
             s, episodes[name, run, controller] = read_run(run, controller)
             if settings is None:
                 settings, first = s, run
-            for key in ("sweeps", *SHARED_SETTINGS):
-                if s[key] != settings[key]:
-                    raise ValueError(f"{run}: {key} {s[key]} differs from {first}'s {settings[key]}")
+            check_shared(s, run, settings, first, ("sweeps", *SHARED_SETTINGS))
     seeds = range(settings["seed"], settings["seed"] + settings["episodes"])
     steps = settings["episode_steps"]
     levels = {}

@@ -209,14 +209,12 @@ class ILSRDConfig(PreTrainedConfig):
         for name in ("temporal_aggregation", "aggregation_renormalize", "multiscale_features", "keep_out_features",
                      "pre_norm", "use_vae", "history_actions", "authority_noise_estimate", "thrust_compensation"):
             checks.boolean(name, getattr(self, name))
-        if self.history_encoding != "steps" and not (self.history_steps and self.history_actions is True):
-            raise ValueError(f"history_encoding {self.history_encoding!r} estimates from the past actions: it needs history_steps >= 1 "
-                             f"and history_actions true, got history_steps={self.history_steps}, "
-                             f"history_actions={self.history_actions}")
-        if self.thrust_compensation and not (self.history_steps and self.history_actions is True):
-            raise ValueError(f"thrust_compensation estimates the thrust response from the past actions: it needs "
-                             f"history_steps >= 1 and history_actions true, got history_steps={self.history_steps}, "
-                             f"history_actions={self.history_actions}")
+        for estimator, on in ((f"history_encoding {self.history_encoding!r}", self.history_encoding != "steps"),
+                              ("thrust_compensation", self.thrust_compensation)):
+            if on and not (self.history_steps and self.history_actions is True):
+                raise ValueError(f"{estimator} estimates from the past actions: it needs history_steps >= 1 and "
+                                 f"history_actions true, got history_steps={self.history_steps}, "
+                                 f"history_actions={self.history_actions}")
         if self.authority_noise_estimate and self.history_encoding == "steps":
             raise ValueError("authority_noise_estimate weighs the authority estimate's prior: it needs history_encoding "
                              "'authority' or 'thrust_authority', got 'steps'")

@@ -348,7 +348,7 @@ class ILSRDPolicy(PreTrainedPolicy):
         that noise in r, which biases ĝ where the commands are that small; the prior's weight
         holds such windows near 1 — with authority_noise_estimate, times `noise_level` of the
         window, so it holds them at any noise."""
-        valid, _, response, residual, position_residual = self._window_responses(history, state)
+        valid, _, _, response, residual, position_residual = self._window_responses(history, state)
         prior = self.authority_prior
         if self.config.authority_noise_estimate:
             prior = prior * self.noise_level(position_residual, valid)
@@ -369,9 +369,8 @@ class ILSRDPolicy(PreTrainedPolicy):
         at each step's mid-attitude (the mean of its two readings' quaternions: at the start's
         tumble of up to 1 rad/s a step turns the body by 0.1 rad); "noise" and "pairs" (B, 1),
         `noise_level`'s sum and count."""
-        valid, past, response, residual, position_residual = self._window_responses(history, state)
-        before = past[..., 6:10]
-        after = torch.cat([before[:, 1:], self._unnorm_state(state)[:, 6:10].double().unsqueeze(1)], dim=1)
+        valid, past, after, response, residual, position_residual = self._window_responses(history, state)
+        before, after = past[..., 6:10], after[..., 6:10]
         after = after * torch.sign((before * after).sum(-1, keepdim=True) + 1e-12)  # q and −q are one attitude
         attitude = dyn.quat_conj(tuple(F.normalize(before + after, dim=-1).unbind(-1)))
         b, r = (valid * torch.stack(dyn.quat_rotate(attitude, tuple(x[..., :3].unbind(-1))), -1)
@@ -394,9 +393,10 @@ class ILSRDPolicy(PreTrainedPolicy):
 
     def _window_responses(self, history: Tensor, state: Tensor):
         """Per pair of consecutive steps in a `history_input` window ending at `state`, float64:
-        its validity (B, k, 1), the earlier physical state (B, k, 13), over `RESPONSE` the nominal
-        model's one-step response to the action and the observed next state less the unforced
-        step (B, k, 6), and the position reading less the nominal model's prediction (B, k, 3)."""
+        its validity (B, k, 1), the earlier and the later physical state (B, k, 13 each), over
+        `RESPONSE` the nominal model's one-step response to the action and the observed next state
+        less the unforced step (B, k, 6), and the position reading less the nominal model's
+        prediction (B, k, 3)."""
         valid = (history[..., -1] == 0).unsqueeze(-1).double()  # a pair is valid where its first step is
         past = self._unnorm_state(history[..., :dyn.STATE_DIM] + state.unsqueeze(1)).double()
         after = torch.cat([past[:, 1:], self._unnorm_state(state).double().unsqueeze(1)], dim=1)
@@ -408,7 +408,7 @@ class ILSRDPolicy(PreTrainedPolicy):
 
         free, commanded = step(torch.zeros_like(action)), step(action)
         response, residual = commanded[..., RESPONSE] - free[..., RESPONSE], after[..., RESPONSE] - free[..., RESPONSE]
-        return valid, past, response, residual, after[..., :3] - commanded[..., :3]
+        return valid, past, after, response, residual, after[..., :3] - commanded[..., :3]
 
     def compensate_thrust(self, action: Tensor, state: Tensor, response: Tensor) -> Tensor:
         """The normalised action (B, 6) whose thrust the plant of body-frame thrust response
@@ -450,15 +450,15 @@ class ILSRDPolicy(PreTrainedPolicy):
             return history
         return self.authority_estimate(history, state)[:, ESTIMATED[self.config.history_encoding]]
 
-    def _closed_loop_history(self, state: Tensor, applied: bool = False) -> Tensor:
+    def _closed_loop_history(self, state: Tensor) -> Tensor:
         """`history_input` at the current normalised state (B, 13) from the last k select_action
-        calls since reset(): their states and the actions the network commanded (applied: the
-        actions sent, after thrust_compensation); missing steps are pads."""
+        calls since reset(): their states and the actions the network commanded (before
+        thrust_compensation); missing steps are pads."""
         k, n, b = self.config.history_steps, len(self._history), state.shape[0]
         states, actions = state.new_zeros(b, k, dyn.STATE_DIM), state.new_zeros(b, k, dyn.ACTION_DIM)
         if n:
-            past_states, commanded, sent = zip(*self._history)
-            states[:, k - n:], actions[:, k - n:] = torch.stack(past_states, 1), torch.stack(sent if applied else commanded, 1)
+            past_states, commanded, _ = zip(*self._history)
+            states[:, k - n:], actions[:, k - n:] = torch.stack(past_states, 1), torch.stack(commanded, 1)
         is_pad = (torch.arange(k, device=state.device) < k - n).expand(b, k)
         return self.history_input(states, actions, is_pad, state)
 
@@ -554,7 +554,10 @@ class ILSRDPolicy(PreTrainedPolicy):
             state, commanded = batch[OBS_STATE], torch.clamp(x, low, high)
             if self.config.thrust_compensation:
                 if self._history:  # the last step's pair joins the episode's sums
-                    last = self.thrust_response_sums(self._closed_loop_history(state, applied=True)[:, -1:], state)
+                    before, _, sent = self._history[-1]
+                    pair = self.history_input(before.unsqueeze(1), sent.unsqueeze(1),
+                                              torch.zeros_like(state[:, :1], dtype=torch.bool), state)
+                    last = self.thrust_response_sums(pair, state)
                     self._response_sums = {k: v + last[k] for k, v in self._response_sums.items()} \
                         if self._response_sums else last
                 if self._response_sums:
