@@ -26,6 +26,7 @@ import tarfile
 import tempfile
 import threading
 import time
+import traceback
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -159,25 +160,71 @@ def _worker_init(parent_pid: int) -> None:
     threading.Thread(target=watchdog, daemon=True).start()
 
 
-def _run_local(fn, tasks, workers):
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=_worker_init, initargs=(os.getpid(),)) as pool:
-        futures = {pool.submit(fn, *args): i for i, args in enumerate(tasks)}
+def _worker_loop(conn, fn: Callable, parent_pid: int) -> None:
+    """A local worker: runs each task its parent sends, answers (True, result) or (False, error),
+    until the parent closes the pipe."""
+    _worker_init(parent_pid)
+    while True:
         try:
-            for future in as_completed(futures):
-                yield futures[future], future.result()
-        except BrokenProcessPool as e:
-            raise WorkerLost(f"a worker process died: {e}") from None
-        except BaseException:
-            processes = list(pool._processes.values())  # no public way before Python 3.14's kill_workers()
-            pool.shutdown(wait=False, cancel_futures=True)
-            for proc in processes:
+            args = conn.recv()
+        except EOFError:
+            return
+        try:
+            answer = (True, fn(*args))
+        except Exception as e:
+            e.add_note(f"raised in the worker process {os.getpid()}:\n{traceback.format_exc()}")
+            answer = (False, e)
+        try:
+            conn.send(answer)
+        except Exception as e:  # an unpicklable result or error
+            conn.send((False, RuntimeError(f"{fn.__name__}: its answer would not pickle: {e!r}")))
+
+
+def _run_local(fn, tasks, workers):
+    """The local backend: `workers` spawned processes, each fed one task at a time through its
+    own pipe. Not ProcessPoolExecutor: on Python < 3.12.8, killing its workers to stop early can
+    deadlock its shutdown (CPython gh-125451), and a Ctrl-C then hangs instead of exiting."""
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")
+    queue = list(enumerate(tasks))[::-1]
+    procs, idle, busy = [], [], {}  # busy: the pipe of each worker with a task -> its task's index
+    try:
+        for _ in range(min(workers, len(queue))):
+            conn, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker_loop, args=(child, fn, os.getpid()), daemon=True)
+            procs.append((proc, conn))
+            proc.start()
+            child.close()  # the worker holds the only other end: its death reads as EOF here
+            idle.append(conn)
+        while queue or busy:
+            while queue and idle:
+                conn = idle.pop()
+                index, args = queue.pop()
+                busy[conn] = index
+                try:
+                    conn.send(args)
+                except OSError:  # a broken pipe: the worker died idle
+                    raise WorkerLost(f"a worker process died before task {index}") from None
+            for conn in wait(list(busy)):
+                try:
+                    ok, value = conn.recv()
+                except EOFError:
+                    raise WorkerLost(f"a worker process died running task {busy[conn]}") from None
+                index = busy.pop(conn)
+                idle.append(conn)
+                if not ok:
+                    raise value
+                yield index, value
+    finally:  # the tasks in flight are killed with their workers; idle workers go too
+        for proc, conn in procs:
+            if proc.pid is not None:
                 proc.kill()
-            raise
+        for proc, conn in procs:
+            if proc.pid is not None:
+                proc.join()
+            conn.close()
 
 
 def _on_node(fn: Callable, *args) -> tuple[str, object]:
