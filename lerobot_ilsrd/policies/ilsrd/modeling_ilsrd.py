@@ -402,11 +402,11 @@ class ILSRDPolicy(PreTrainedPolicy):
         after = torch.cat([past[:, 1:], self._unnorm_state(state).double().unsqueeze(1)], dim=1)
         action = self._unnorm_action(history[..., dyn.STATE_DIM:dyn.STATE_DIM + dyn.ACTION_DIM]).double()
 
-        def step(u: Tensor) -> Tensor:
-            out = dyn.rk4_step(tuple(past.unbind(-1)), tuple(u.unbind(-1)), self.nominal_plant, self.config.dt)
-            return torch.stack(out, dim=-1)
-
-        free, commanded = step(torch.zeros_like(action)), step(action)
+        # The unforced and the commanded step in one call (the states broadcast over the pair):
+        # half the small-tensor operations of two, on the closed loop's hot path.
+        both = torch.stack([torch.zeros_like(action), action])  # (2, B, k, 6)
+        out = dyn.rk4_step(tuple(past.unbind(-1)), tuple(both.unbind(-1)), self.nominal_plant, self.config.dt)
+        free, commanded = torch.stack(out, dim=-1).unbind(0)
         response, residual = commanded[..., RESPONSE] - free[..., RESPONSE], after[..., RESPONSE] - free[..., RESPONSE]
         return valid, past, after, response, residual, after[..., :3] - commanded[..., :3]
 
