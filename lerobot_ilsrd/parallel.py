@@ -143,8 +143,8 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], workers: int, backend: str =
 
 
 def _worker_init(parent_pid: int) -> None:
-    """Pool workers leave Ctrl-C to their parent and die with it, even when it is killed -9
-    (they would otherwise go on, reparented, and block forever on their results)."""
+    """Local workers leave Ctrl-C to their parent and die with it, even when it is killed -9
+    (they would otherwise go on, reparented, and block forever on their pipes)."""
     from tqdm import tqdm
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
